@@ -1,0 +1,812 @@
+"""The training harness both recipes share.
+
+``recipes/vlearn/train.py`` and ``recipes/sac/train.py`` differ only in the loss module and
+its optimisers; everything else lives here once: environments (dm_control, Gymnasium
+MuJoCo, MyoSuite), the actor and critic networks, TorchRL's ``Collector``, the replay
+buffer, logging through ``torchrl.record.loggers``, deterministic evaluation, atomic
+checkpoints with ``resume=<path>``, and the training loop itself, which reads
+
+    collect -> extend -> update -> log -> evaluate -> checkpoint
+
+with each block timed under ``timeit``.
+
+Units: every data counter in the config (``total_frames``, ``frames_per_batch``,
+``init_random_frames``, ``eval.every_frames``, ``checkpoint.every_frames``) counts *frames*,
+i.e. simulator steps (SPEC §7). A policy step is ``env.action_repeat`` frames; one replay
+transition is one policy step, and ``optim.utd_ratio`` is gradient steps per policy step.
+"""
+
+from __future__ import annotations
+
+import csv
+import ctypes.util
+import json
+import os
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+# dm_control picks an OpenGL backend on import and warns through glfw when there is no
+# display. We never render, so headless machines get EGL when it exists, else no renderer.
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "disable"
+
+import numpy as np
+import torch
+import tqdm
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl._utils import timeit
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import (
+    LazyTensorStorage,
+    TensorDictPrioritizedReplayBuffer,
+    TensorDictReplayBuffer,
+)
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    DoubleToFloat,
+    EnvCreator,
+    FrameSkipTransform,
+    ParallelEnv,
+    RewardSum,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+)
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
+
+__all__ = [
+    "Agent",
+    "CheckpointError",
+    "OptimizerGroup",
+    "evaluate",
+    "fill_warmup_log_prob",
+    "load_checkpoint",
+    "make_actor",
+    "make_collector",
+    "make_critic",
+    "make_environment",
+    "make_logger",
+    "make_replay_buffer",
+    "save_checkpoint",
+    "train",
+    "uniform_log_density",
+]
+
+CHECKPOINT_VERSION = 1
+ENV_LIBRARIES = ("dm_control", "gymnasium", "myosuite")
+_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU}
+_DISTRIBUTIONS = ("tanh_normal", "normal")
+_LOGGERS = ("csv", "wandb", "tensorboard", "none")
+
+
+# ====================================================================================
+# Environments
+# ====================================================================================
+
+
+def _dm_control_env(name: str, device: str) -> TransformedEnv:
+    from dm_control import suite
+    from torchrl.envs import DMControlEnv
+
+    domain, _, task = name.partition("-")
+    valid = sorted(f"{d}-{t}" for d, t in suite.ALL_TASKS)
+    if f"{domain}-{task}" not in valid:
+        raise ValueError(
+            f"env.name={name!r} is not a dm_control task; write it as 'domain-task', "
+            f"one of: {', '.join(valid)}."
+        )
+    env = DMControlEnv(domain, task, device=device)
+    # dm_control observations are a dict of float64 arrays: one float32 vector (SPEC §6).
+    obs_keys = list(env.observation_spec.keys())
+    return TransformedEnv(env, CatTensors(in_keys=obs_keys, out_key="observation"))
+
+
+def _gym_env(name: str, device: str, prefix: str) -> TransformedEnv:
+    import gymnasium
+    from torchrl.envs import GymEnv
+    from torchrl.envs.libs.gym import set_gym_backend
+
+    valid = sorted(
+        k
+        for k, spec in gymnasium.registry.items()
+        if prefix in str(spec.entry_point).lower()
+    )
+    if name not in valid:
+        raise ValueError(
+            f"env.name={name!r} is not a registered {prefix} environment; one of: "
+            f"{', '.join(valid)}."
+        )
+    with set_gym_backend("gymnasium"):
+        return TransformedEnv(GymEnv(name, device=device))
+
+
+def _myosuite_env(name: str, device: str) -> TransformedEnv:
+    try:
+        import myosuite  # noqa: F401  (importing registers the myo* gymnasium ids)
+    except ImportError as err:
+        raise ImportError(
+            "env.library=myosuite needs MyoSuite: pip install -e '.[myosuite]' (it pins "
+            "gymnasium<1.3, so use a separate environment if yours is newer)."
+        ) from err
+    return _gym_env(name, device, prefix="myosuite")
+
+
+def _make_base_env(env_cfg: DictConfig, device: str) -> TransformedEnv:
+    if env_cfg.library == "dm_control":
+        return _dm_control_env(env_cfg.name, device)
+    if env_cfg.library == "gymnasium":
+        return _gym_env(env_cfg.name, device, prefix="mujoco")
+    if env_cfg.library == "myosuite":
+        return _myosuite_env(env_cfg.name, device)
+    raise ValueError(
+        f"env.library={env_cfg.library!r}; choose one of {list(ENV_LIBRARIES)}."
+    )
+
+
+def _make_single_env(env_cfg: DictConfig, device: str = "cpu") -> TransformedEnv:
+    env = _make_base_env(env_cfg, device)
+    # FrameSkip sums the reward over the repeated frames; StepCounter then counts policy
+    # steps. Time limits arrive as `truncated` (never `terminated`).
+    if env_cfg.action_repeat > 1:
+        env.append_transform(FrameSkipTransform(env_cfg.action_repeat))
+    env.append_transform(
+        Compose(
+            DoubleToFloat(),
+            StepCounter(max_steps=env_cfg.get("max_episode_steps")),
+            RewardSum(),
+        )
+    )
+    return env
+
+
+def make_environment(
+    env_cfg: DictConfig, *, num_envs: int = 1, parallel: bool = False, device: str = "cpu"
+):
+    """Build a (batched) environment from the ``env`` config group.
+
+    Args:
+        env_cfg: ``library`` (one of ``ENV_LIBRARIES``), ``name`` (``"domain-task"`` for
+            dm_control, a registered id otherwise), ``action_repeat`` and optional
+            ``max_episode_steps`` (policy steps).
+
+    Keyword Args:
+        num_envs: environments stepped as one batch. Defaults to ``1`` (no batch dim).
+        parallel: one process per environment (``ParallelEnv``) instead of ``SerialEnv``.
+            Defaults to ``False``.
+        device: environment device. Defaults to ``"cpu"``.
+
+    Raises:
+        ValueError: unknown library or environment name; the message lists valid names.
+    """
+    if num_envs == 1:
+        return _make_single_env(env_cfg, device)
+    # Validate the name here, in this process, so the error does not come from a worker.
+    _make_base_env(env_cfg, device).close()
+    creator = EnvCreator(lambda: _make_single_env(env_cfg, device))
+    batched = ParallelEnv if parallel else SerialEnv
+    return batched(num_envs, creator)
+
+
+def uniform_log_density(action_spec) -> float:
+    """Log density of a uniform action on the spec's box, ``-sum(log(high - low))``."""
+    low, high = action_spec.space.low, action_spec.space.high
+    return float(-torch.log(high - low).sum())
+
+
+def fill_warmup_log_prob(
+    batch: TensorDictBase, log_density: float, key: str = "action_log_prob"
+) -> TensorDictBase:
+    """Overwrite the behaviour log-prob of random warm-up transitions, in place.
+
+    A collector's ``init_random_frames`` leaves policy outputs zero-filled (SPEC §6), but
+    the IS weights need the true behaviour density: uniform on the action box, measured
+    in the action space the actor's ``log_prob`` uses (the squashed space of
+    ``TanhNormal``).
+    """
+    batch.set(key, torch.full_like(batch.get(key), log_density))
+    return batch
+
+
+# ====================================================================================
+# Networks
+# ====================================================================================
+
+
+def _mlp(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequential:
+    if net_cfg.activation not in _ACTIVATIONS:
+        raise ValueError(
+            f"network.activation={net_cfg.activation!r}; choose one of "
+            f"{sorted(_ACTIVATIONS)}."
+        )
+    layers: list[nn.Module] = []
+    width = in_features
+    for hidden in net_cfg.hidden_sizes:
+        layers.append(nn.Linear(width, hidden))
+        if net_cfg.layer_norm:
+            layers.append(nn.LayerNorm(hidden))
+        layers.append(_ACTIVATIONS[net_cfg.activation]())
+        width = hidden
+    layers.append(nn.Linear(width, out_features))
+    return nn.Sequential(*layers)
+
+
+def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticActor:
+    """Gaussian policy ``observation -> (loc, scale) -> action``, with ``action_log_prob``.
+
+    ``network.distribution`` is ``"tanh_normal"`` (squashed into the action box, TorchRL's
+    SAC default) or ``"normal"`` (unbounded; the simulator clamps the control).
+    """
+    if net_cfg.distribution not in _DISTRIBUTIONS:
+        raise ValueError(
+            f"network.distribution={net_cfg.distribution!r}; choose one of "
+            f"{list(_DISTRIBUTIONS)}."
+        )
+    act_dim = action_spec.shape[-1]
+    net = nn.Sequential(
+        _mlp(obs_dim, 2 * act_dim, net_cfg),
+        NormalParamExtractor(
+            scale_mapping=f"biased_softplus_{net_cfg.default_policy_scale}",
+            scale_lb=net_cfg.scale_lb,
+        ),
+    )
+    if net_cfg.distribution == "tanh_normal":
+        dist_class = TanhNormal
+        dist_kwargs = {
+            "low": action_spec.space.low,
+            "high": action_spec.space.high,
+            "tanh_loc": False,
+        }
+    else:
+        dist_class, dist_kwargs = IndependentNormal, {}
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=dist_class,
+        distribution_kwargs=dist_kwargs,
+        return_log_prob=True,
+        default_interaction_type=InteractionType.RANDOM,
+    )
+
+
+class _ConcatInputs(nn.Module):
+    """Concatenate the inputs along the last dim, then apply ``net``: ``Q(s, a)``."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat(inputs, dim=-1))
+
+
+def make_critic(
+    net_cfg: DictConfig, obs_dim: int, action_dim: int | None = None
+) -> ValueOperator:
+    """State-value ``V(s)`` (``action_dim=None``, writes ``state_value``) or ``Q(s, a)``.
+
+    ``Q`` reads ``observation`` and ``action`` and writes ``state_action_value``.
+    """
+    if action_dim is None:
+        return ValueOperator(_mlp(obs_dim, 1, net_cfg), in_keys=["observation"])
+    net = _ConcatInputs(_mlp(obs_dim + action_dim, 1, net_cfg))
+    return ValueOperator(net, in_keys=["observation", "action"])
+
+
+# ====================================================================================
+# Collector, replay buffer, logger
+# ====================================================================================
+
+
+def make_collector(cfg: DictConfig, policy, *, total_steps: int, random_steps: int):
+    """TorchRL ``Collector`` (or ``MultiSyncCollector``) over ``cfg.env``; counts in policy steps.
+
+    ``collector.num_workers > 1`` runs that many processes, each with
+    ``collector.num_envs`` environments, and splits the warm-up between them (each
+    worker counts its own random frames).
+    """
+    c = cfg.collector
+    steps_per_batch = c.frames_per_batch // cfg.env.action_repeat
+    kwargs = dict(
+        frames_per_batch=steps_per_batch,
+        total_frames=total_steps,
+        device=cfg.collector.device or None,
+    )
+
+    def env_fn():
+        return make_environment(cfg.env, num_envs=c.num_envs, parallel=c.parallel_envs)
+
+    if c.num_workers > 1:
+        collector = MultiSyncCollector(
+            [env_fn] * c.num_workers,
+            policy,
+            init_random_frames=random_steps // c.num_workers,
+            **kwargs,
+        )
+    else:
+        collector = Collector(env_fn(), policy, init_random_frames=random_steps, **kwargs)
+    return collector
+
+
+def make_replay_buffer(rb_cfg: DictConfig, *, batch_size: int, device: str):
+    """``TensorDictReplayBuffer`` or, with ``prioritized: true``, its prioritized sibling.
+
+    Storage is a ``LazyTensorStorage`` of ``size`` transitions on ``rb_cfg.device``
+    (defaults to the training device). No prefetch thread: sampling stays on the main
+    thread so that seeded runs are reproducible.
+    """
+    storage = LazyTensorStorage(rb_cfg.size, device=rb_cfg.device or device)
+    if rb_cfg.prioritized:
+        return TensorDictPrioritizedReplayBuffer(
+            alpha=rb_cfg.alpha,
+            beta=rb_cfg.beta,
+            storage=storage,
+            batch_size=batch_size,
+            priority_key="td_error",
+        )
+    return TensorDictReplayBuffer(storage=storage, batch_size=batch_size)
+
+
+def make_logger(cfg: DictConfig, run_dir: Path, wandb_id: str | None = None) -> Logger | None:
+    """One of TorchRL's loggers, writing under ``run_dir``.
+
+    ``csv`` writes ``run_dir/scalars/<metric>.csv`` (``step,value`` rows, step = frames).
+    ``wandb`` honours ``WANDB_MODE`` and ``logger.wandb.mode`` (``online``/``offline``),
+    with project, entity, group, tags and run name from the config.
+    """
+    backend = cfg.logger.backend or "none"
+    if backend not in _LOGGERS:
+        raise ValueError(f"logger.backend={backend!r}; choose one of {list(_LOGGERS)}.")
+    if backend == "none":
+        return None
+    if backend == "csv":
+        return CSVLogger(exp_name=run_dir.name, log_dir=str(run_dir.parent))
+    if backend == "tensorboard":
+        return TensorboardLogger(exp_name=run_dir.name, log_dir=str(run_dir.parent))
+    w = cfg.logger.wandb
+    kwargs = {
+        "entity": w.entity,
+        "group": w.group,
+        "tags": list(w.tags or []),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    if w.mode:
+        kwargs["mode"] = w.mode
+    return WandbLogger(
+        exp_name=w.name or run_dir.name,
+        save_dir=str(run_dir),
+        project=w.project,
+        id=wandb_id,
+        log_env_packages=False,
+        **kwargs,
+    )
+
+
+# ====================================================================================
+# Evaluation
+# ====================================================================================
+
+
+def evaluate(env, policy, *, episodes: int, max_steps: int) -> list[float]:
+    """Returns of ``episodes`` full episodes of ``policy`` (``None``: uniform random).
+
+    The policy acts deterministically (the distribution's mode: ``tanh(loc)`` for
+    ``TanhNormal``), as SPEC §4 evaluates.
+    """
+    returns = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+            returns.append(float(rollout["next", "reward"].sum()))
+    return returns
+
+
+# ====================================================================================
+# Checkpoints
+# ====================================================================================
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be read, or does not match the run that tries to resume it."""
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write ``state`` atomically: a temporary file in the same directory, then rename.
+
+    A run killed mid-write leaves the previous checkpoint intact.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, *, algorithm: str) -> dict:
+    """Read a checkpoint written by :func:`save_checkpoint` for ``algorithm``.
+
+    Checkpoints are pickles (they hold RNG states and the replay buffer): load only
+    files you wrote.
+
+    Raises:
+        CheckpointError: missing, unreadable or truncated file, another format version, or
+            another algorithm. Never a silent fresh start.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"resume={str(path)!r}: no such checkpoint file.")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises several types for a damaged zip/pickle
+        raise CheckpointError(
+            f"resume={str(path)!r} is corrupt or not a checkpoint ({type(err).__name__}: "
+            f"{err}). Point resume= at an intact checkpoint, or drop it to start afresh."
+        ) from err
+    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+        found = state.get("version") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(
+            f"resume={str(path)!r} has checkpoint version {found!r}; this harness reads "
+            f"version {CHECKPOINT_VERSION}."
+        )
+    if state["algorithm"] != algorithm:
+        raise CheckpointError(
+            f"resume={str(path)!r} was written by the {state['algorithm']!r} recipe; "
+            f"resume it with recipes/{state['algorithm']}/train.py, not {algorithm!r}."
+        )
+    return state
+
+
+def _load_module_state(name: str, module, state: dict, path) -> None:
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, KeyError, ValueError) as err:
+        raise CheckpointError(
+            f"resume={str(path)!r}: the saved {name} does not fit this config "
+            f"(different network sizes, env or loss options?): {err}"
+        ) from err
+
+
+def _rng_state() -> dict:
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+# ====================================================================================
+# The training loop
+# ====================================================================================
+
+
+@dataclass
+class OptimizerGroup:
+    """One optimiser and the loss terms whose gradient it follows.
+
+    Groups step in list order (critic first, SPEC §4). Each group's gradient is taken
+    only w.r.t. its own ``params``, so a term that leaks into other parameters cannot move
+    them.
+    """
+
+    name: str
+    loss_keys: tuple[str, ...]
+    params: list[torch.Tensor]
+    optimizer: torch.optim.Optimizer
+
+
+@dataclass
+class Agent:
+    """What a recipe hands the harness: networks, loss, optimisers, target updater."""
+
+    actor: ProbabilisticActor
+    loss_module: nn.Module
+    target_updater: object
+    groups: list[OptimizerGroup]
+    eval_policy: nn.Module | None = None
+
+
+def _check_counts(cfg: DictConfig) -> None:
+    c, ar = cfg.collector, cfg.env.action_repeat
+    for key in ("total_frames", "frames_per_batch", "init_random_frames"):
+        if c[key] % ar:
+            raise ValueError(
+                f"collector.{key}={c[key]} is not a multiple of env.action_repeat={ar}; "
+                "counters are in frames and a policy step is action_repeat frames."
+            )
+    if c.init_random_frames % c.frames_per_batch:
+        raise ValueError(
+            f"collector.init_random_frames={c.init_random_frames} must be a multiple of "
+            f"collector.frames_per_batch={c.frames_per_batch}: the collector decides "
+            "random vs policy actions per batch."
+        )
+
+
+def _run_dir(cfg: DictConfig, algorithm: str) -> Path:
+    if cfg.logger.run_dir:
+        return Path(cfg.logger.run_dir)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = f"{algorithm}_{cfg.env.name}_s{cfg.seed}_{stamp}"
+    return Path(cfg.logger.log_dir) / name
+
+
+def _append_eval_row(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def _make_update(agent: Agent, max_grad_norm: float, replay_buffer, prioritized: bool):
+    loss_module, groups = agent.loss_module, agent.groups
+
+    def update(batch: TensorDictBase) -> TensorDictBase:
+        out = loss_module(batch)
+        metrics = {}
+        for i, group in enumerate(groups):
+            group.optimizer.zero_grad(set_to_none=True)
+            total = sum(out[k] for k in group.loss_keys)
+            # Graphs of the terms can share nodes: keep them until the last group.
+            torch.autograd.backward(
+                total, inputs=group.params, retain_graph=i < len(groups) - 1
+            )
+            norm = nn.utils.clip_grad_norm_(group.params, max_grad_norm)
+            metrics[f"grad_norm_{group.name}"] = norm
+        for group in groups:
+            group.optimizer.step()
+        agent.target_updater.step()
+        if prioritized:
+            replay_buffer.update_tensordict_priority(batch)
+        scalars = {
+            k: v.detach().float().mean()
+            for k, v in out.items()
+            if isinstance(v, torch.Tensor) and v.is_floating_point()
+        }
+        scalars.update(metrics)
+        return TensorDict(scalars, [])
+
+    return update
+
+
+def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]) -> dict:
+    """Train, evaluate and checkpoint; returns the run summary (also ``summary.json``).
+
+    Args:
+        cfg: the recipe config (see ``recipes/*/config.yaml``).
+        make_agent: ``(cfg, obs_dim, action_spec) -> Agent``, the recipe's only part.
+    """
+    _check_counts(cfg)
+    algorithm = cfg.algorithm
+    resume_state = load_checkpoint(cfg.resume, algorithm=algorithm) if cfg.resume else None
+    device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+
+    run_dir = Path(resume_state["run_dir"]) if resume_state else _run_dir(cfg, algorithm)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(cfg, run_dir / ("config.yaml" if not resume_state else "config_resume.yaml"))
+
+    ar = cfg.env.action_repeat
+    eval_env = make_environment(cfg.env)
+    eval_env.set_seed(cfg.seed + 10_000)  # distinct from every training worker's seed
+    obs_dim = eval_env.observation_spec["observation"].shape[-1]
+    action_spec = eval_env.action_spec_unbatched
+    agent = make_agent(cfg, obs_dim, action_spec)
+    agent.loss_module.to(device)
+    eval_policy = agent.eval_policy or agent.actor
+    log_density = uniform_log_density(action_spec)
+    prioritized = cfg.replay_buffer.prioritized
+    replay_buffer = make_replay_buffer(
+        cfg.replay_buffer, batch_size=cfg.optim.batch_size, device=device
+    )
+
+    # Counters (frames = simulator steps; steps = policy steps = transitions).
+    frames, updates = 0, 0
+    next_eval = cfg.eval.every_frames
+    next_ckpt = cfg.checkpoint.every_frames
+    random_return = None
+    wandb_id = None
+    if resume_state:
+        _load_module_state("loss module", agent.loss_module, resume_state["loss"], cfg.resume)
+        for group in agent.groups:
+            _load_module_state(
+                f"{group.name} optimizer",
+                group.optimizer,
+                resume_state["optimizers"][group.name],
+                cfg.resume,
+            )
+        if resume_state.get("replay_buffer") is not None:
+            replay_buffer.load_state_dict(resume_state["replay_buffer"])
+        c = resume_state["counters"]
+        frames, updates, next_eval, next_ckpt = (
+            c["frames"], c["updates"], c["next_eval"], c["next_ckpt"]
+        )
+        random_return = c["random_return"]
+        wandb_id = resume_state.get("wandb_id")
+        _set_rng_state(resume_state["rng"])
+    logger = make_logger(cfg, run_dir, wandb_id=wandb_id)
+
+    def log(metrics: dict) -> None:
+        if logger is not None:
+            for name, value in metrics.items():
+                logger.log_scalar(name, float(value), step=frames)
+
+    eval_csv = run_dir / "eval.csv"
+    max_eval_steps = cfg.eval.max_episode_steps
+
+    def run_eval() -> float:
+        with timeit("eval"):
+            returns = evaluate(
+                eval_env, eval_policy, episodes=cfg.eval.episodes, max_steps=max_eval_steps
+            )
+        mean, std = float(np.mean(returns)), float(np.std(returns))
+        _append_eval_row(
+            eval_csv,
+            {
+                "frames": frames,
+                "policy_steps": frames // ar,
+                "updates": updates,
+                "return_mean": mean,
+                "return_std": std,
+                "episodes": len(returns),
+            },
+        )
+        log({"eval/return": mean, "eval/return_std": std})
+        return mean
+
+    if random_return is None:
+        returns = evaluate(eval_env, None, episodes=cfg.eval.episodes, max_steps=max_eval_steps)
+        random_return = float(np.mean(returns))
+        log({"eval/random_policy_return": random_return})
+        print(f"Random-policy return: {random_return:.1f} over {len(returns)} episodes.")
+
+    def checkpoint() -> None:
+        with timeit("checkpoint"):
+            save_checkpoint(
+                run_dir / "checkpoints" / "last.pt",
+                {
+                    "version": CHECKPOINT_VERSION,
+                    "algorithm": algorithm,
+                    "run_dir": str(run_dir),
+                    "config": OmegaConf.to_container(cfg, resolve=True),
+                    "loss": agent.loss_module.state_dict(),
+                    "actor": agent.actor.state_dict(),
+                    "optimizers": {g.name: g.optimizer.state_dict() for g in agent.groups},
+                    "replay_buffer": (
+                        replay_buffer.state_dict() if cfg.checkpoint.replay_buffer else None
+                    ),
+                    "counters": {
+                        "frames": frames,
+                        "updates": updates,
+                        "next_eval": next_eval,
+                        "next_ckpt": next_ckpt,
+                        "random_return": random_return,
+                    },
+                    "logger_step": frames,
+                    "wandb_id": getattr(getattr(logger, "experiment", None), "id", None),
+                    "rng": _rng_state(),
+                },
+            )
+
+    total_frames = cfg.collector.total_frames
+    random_frames_left = max(0, cfg.collector.init_random_frames - frames)
+    collector = make_collector(
+        cfg,
+        agent.actor,
+        total_steps=(total_frames - frames) // ar,
+        random_steps=random_frames_left // ar,
+    )
+    # Seeded per run and, after a resume, per restart: never replay the same episodes.
+    collector.set_seed(cfg.seed + frames)
+    update = _make_update(agent, cfg.optim.max_grad_norm, replay_buffer, prioritized)
+    updates_per_batch = int(cfg.optim.utd_ratio * cfg.collector.frames_per_batch // ar)
+    learning_starts = max(cfg.collector.init_random_frames, cfg.optim.batch_size * ar)
+
+    pbar = tqdm.tqdm(
+        total=total_frames, initial=frames, unit="frame", mininterval=cfg.logger.pbar_interval
+    )
+    start, start_frames, last_eval = time.perf_counter(), frames, float("nan")
+    timeit.reset()
+    for batch in collector:
+        # --- collect -------------------------------------------------------------
+        batch = batch.reshape(-1)
+        if frames < cfg.collector.init_random_frames:
+            fill_warmup_log_prob(batch, log_density)
+        batch_frames = batch.numel() * ar
+        frames += batch_frames
+        pbar.update(batch_frames)
+
+        # --- extend --------------------------------------------------------------
+        with timeit("extend"):
+            replay_buffer.extend(batch)
+
+        # --- update --------------------------------------------------------------
+        metrics = {}
+        if frames >= learning_starts:
+            losses = []
+            for _ in range(updates_per_batch):
+                with timeit("sample"):
+                    sample = replay_buffer.sample().to(device)
+                with timeit("update"):
+                    losses.append(update(sample))
+            updates += updates_per_batch
+            metrics.update(
+                {f"train/{k}": v for k, v in torch.stack(losses).mean().items()}
+            )
+        collector.update_policy_weights_()
+
+        # --- log -----------------------------------------------------------------
+        done = batch["next", "done"].squeeze(-1)
+        if done.any():
+            metrics["train/episode_return"] = batch["next", "episode_reward"][done].mean()
+            metrics["train/episode_length"] = (
+                batch["next", "step_count"][done].float().mean() * ar
+            )
+        elapsed = time.perf_counter() - start
+        metrics.update(
+            {
+                "train/frames": frames,
+                "train/policy_steps": frames // ar,
+                "train/updates": updates,
+                "time/frames_per_s": (frames - start_frames) / max(elapsed, 1e-9),
+                **{f"time/{k}": v for k, v in timeit.todict(percall=False).items()},
+            }
+        )
+        log(metrics)
+
+        # --- evaluate, checkpoint ------------------------------------------------
+        if frames >= next_eval or frames >= total_frames:
+            last_eval = run_eval()
+            while next_eval <= frames:
+                next_eval += cfg.eval.every_frames
+        pbar.set_postfix(
+            fps=f"{metrics['time/frames_per_s']:.0f}", eval=f"{last_eval:.1f}", refresh=False
+        )
+        if frames >= next_ckpt or frames >= total_frames:
+            while next_ckpt <= frames:
+                next_ckpt += cfg.checkpoint.every_frames
+            checkpoint()
+    pbar.close()
+    collector.shutdown()
+    eval_env.close()
+
+    summary = {
+        "algorithm": algorithm,
+        "env": f"{cfg.env.library}/{cfg.env.name}",
+        "seed": cfg.seed,
+        "frames": frames,
+        "policy_steps": frames // ar,
+        "updates": updates,
+        "final_eval_return": last_eval,
+        "random_policy_return": random_return,
+        "wall_time_s": time.perf_counter() - start,
+        "run_dir": str(run_dir),
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if logger is not None and isinstance(logger, WandbLogger):
+        logger.experiment.finish()
+    print(
+        f"Final evaluation return {last_eval:.1f} (random policy {random_return:.1f}) after "
+        f"{frames} frames / {frames // ar} policy steps / {updates} updates in "
+        f"{summary['wall_time_s']:.0f} s. Logs, eval.csv, checkpoints: {run_dir}"
+    )
+    return summary

@@ -1,0 +1,373 @@
+"""Pure tensor maths of the TRPL projections (SPEC §5).
+
+Every function here takes and returns tensors; no tensordict keys, no host synchronisation,
+no data-dependent Python branching, so everything runs under ``torch.compile(fullgraph=True)``
+and inside CUDA graphs. Covariances are given by their square-root parameters:
+
+- ``"diag"``: ``scale`` is the standard-deviation vector, shape ``(*batch, k)``;
+- ``"full"``: ``scale`` is the lower Cholesky factor :math:`L` with :math:`\\Sigma = LL^\\top`,
+  shape ``(*batch, k, k)``.
+
+Where a bound already holds, the projection returns its input through a ``torch.where`` whose
+other branch is kept finite (safe denominators, safe square-root inputs): an ``inf`` in the
+inactive branch would turn into ``NaN`` in the backward pass (``inf * 0``), even though the
+forward value is right. This matters most at initialisation, where :math:`\\pi = \\pi_{old}`
+and every distance is exactly zero.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "COV_TYPES",
+    "KINDS",
+    "cov_distance",
+    "gaussian_entropy",
+    "gaussian_kl",
+    "kl_cov_multiplier",
+    "mahalanobis",
+    "mean_distance",
+    "project",
+    "project_mean",
+    "sqrtm_psd",
+    "trust_region_distance",
+]
+
+KINDS = ("kl", "w2", "frobenius")
+COV_TYPES = ("diag", "full")
+
+
+# --------------------------------------------------------------------------------------
+# Small linear-algebra helpers
+# --------------------------------------------------------------------------------------
+def _covariance(scale: Tensor, cov_type: str) -> Tensor:
+    """Variance vector (diag) or covariance matrix (full) from the square-root parameter."""
+    if cov_type == "diag":
+        return scale.square()
+    return scale @ scale.transpose(-1, -2)
+
+
+def _logdet(scale: Tensor, cov_type: str) -> Tensor:
+    """:math:`\\log|\\Sigma|` from the std vector or the Cholesky factor."""
+    diag = scale if cov_type == "diag" else torch.diagonal(scale, dim1=-2, dim2=-1)
+    return 2.0 * diag.abs().log().sum(-1)
+
+
+def _whiten(x: Tensor, old_scale: Tensor, cov_type: str) -> Tensor:
+    """:math:`L_o^{-1} x` for a vector ``x`` (diag: elementwise division)."""
+    if cov_type == "diag":
+        return x / old_scale
+    return torch.linalg.solve_triangular(old_scale, x.unsqueeze(-1), upper=False).squeeze(-1)
+
+
+def _safe_ratio_sqrt(dist: Tensor, bound: Tensor | float, active: Tensor) -> Tensor:
+    """:math:`\\sqrt{d/\\epsilon} - 1` where ``active``, 0 elsewhere, finite in both branches."""
+    safe = torch.where(active, dist, torch.full_like(dist, 1.0) * bound)
+    return torch.sqrt(safe / bound) - 1.0
+
+
+def mahalanobis(loc: Tensor, old_loc: Tensor, old_scale: Tensor, cov_type: str) -> Tensor:
+    """:math:`(\\mu - \\mu_o)^\\top \\Sigma_o^{-1} (\\mu - \\mu_o)`, shape ``batch``."""
+    return _whiten(loc - old_loc, old_scale, cov_type).square().sum(-1)
+
+
+class _SqrtmPSD(torch.autograd.Function):
+    """Symmetric square root of an SPD matrix with a degeneracy-free backward pass.
+
+    The forward pass uses ``eigh``. Differentiating ``eigh`` directly divides by eigenvalue
+    gaps, which are zero for isotropic covariances (the usual initialisation). Instead the
+    backward solves the Sylvester equation :math:`S X + X S = G` in the eigenbasis, whose
+    denominators :math:`\\sqrt{\\lambda_i} + \\sqrt{\\lambda_j}` are always positive.
+    """
+
+    @staticmethod
+    def forward(ctx, matrix: Tensor) -> Tensor:
+        evals, evecs = torch.linalg.eigh(matrix)
+        root = evals.clamp_min(torch.finfo(matrix.dtype).tiny).sqrt()
+        ctx.save_for_backward(root, evecs)
+        return (evecs * root.unsqueeze(-2)) @ evecs.transpose(-1, -2)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        root, evecs = ctx.saved_tensors
+        grad = 0.5 * (grad + grad.transpose(-1, -2))
+        rotated = evecs.transpose(-1, -2) @ grad @ evecs
+        rotated = rotated / (root.unsqueeze(-1) + root.unsqueeze(-2))
+        return evecs @ rotated @ evecs.transpose(-1, -2)
+
+
+def sqrtm_psd(matrix: Tensor) -> Tensor:
+    """Symmetric square root :math:`S` with :math:`S S = \\Sigma` of a batch of SPD matrices."""
+    return _SqrtmPSD.apply(matrix)
+
+
+# --------------------------------------------------------------------------------------
+# Distances
+# --------------------------------------------------------------------------------------
+def mean_distance(
+    kind: str, loc: Tensor, old_loc: Tensor, old_scale: Tensor, cov_type: str
+) -> Tensor:
+    """Mean part of the trust-region distance: Mahalanobis, halved for KL (SPEC §5)."""
+    maha = mahalanobis(loc, old_loc, old_scale, cov_type)
+    return 0.5 * maha if kind == "kl" else maha
+
+
+def _kl_cov_diag(var: Tensor, old_var: Tensor) -> Tensor:
+    ratio = var / old_var
+    return 0.5 * (ratio - 1.0 - ratio.log()).sum(-1)
+
+
+def cov_distance(kind: str, scale: Tensor, old_scale: Tensor, cov_type: str) -> Tensor:
+    """Covariance part of the trust-region distance :math:`d_\\Sigma(\\Sigma, \\Sigma_o)`.
+
+    - ``"kl"``: :math:`\\tfrac12[\\mathrm{tr}(\\Sigma_o^{-1}\\Sigma) - k + \\log|\\Sigma_o| -
+      \\log|\\Sigma|]`;
+    - ``"w2"``: :math:`\\|S_o^{-1} S - I\\|_F^2` with :math:`S = \\Sigma^{1/2}` (the
+      precision-scaled commutative form);
+    - ``"frobenius"``: :math:`\\|\\Sigma - \\Sigma_o\\|_F^2`.
+    """
+    if cov_type == "diag":
+        if kind == "kl":
+            return _kl_cov_diag(scale.square(), old_scale.square())
+        if kind == "w2":
+            return (scale / old_scale - 1.0).square().sum(-1)
+        return (scale.square() - old_scale.square()).square().sum(-1)
+    k = scale.shape[-1]
+    if kind == "kl":
+        whitened = torch.linalg.solve_triangular(old_scale, scale, upper=False)
+        trace = whitened.square().sum((-2, -1))
+        return 0.5 * (trace - k + _logdet(old_scale, cov_type) - _logdet(scale, cov_type))
+    if kind == "w2":
+        root, old_root = _sqrt_pair(scale, old_scale)
+        scaled = torch.linalg.solve(old_root, root)
+        eye = torch.eye(k, dtype=scale.dtype, device=scale.device)
+        return (scaled - eye).square().sum((-2, -1))
+    diff = _covariance(scale, cov_type) - _covariance(old_scale, cov_type)
+    return diff.square().sum((-2, -1))
+
+
+def _sqrt_pair(scale: Tensor, old_scale: Tensor) -> tuple[Tensor, Tensor]:
+    return sqrtm_psd(_covariance(scale, "full")), sqrtm_psd(_covariance(old_scale, "full"))
+
+
+def gaussian_kl(
+    loc: Tensor, scale: Tensor, ref_loc: Tensor, ref_scale: Tensor, cov_type: str = "diag"
+) -> tuple[Tensor, Tensor]:
+    """:math:`\\mathrm{KL}(p \\| \\mathrm{ref})` of two Gaussians, split into mean and covariance.
+
+    The two parts sum to the full KL divergence. Each has shape ``batch``.
+    """
+    return (
+        mean_distance("kl", loc, ref_loc, ref_scale, cov_type),
+        cov_distance("kl", scale, ref_scale, cov_type),
+    )
+
+
+def trust_region_distance(
+    kind: str,
+    loc: Tensor,
+    scale: Tensor,
+    ref_loc: Tensor,
+    ref_scale: Tensor,
+    cov_type: str = "diag",
+) -> tuple[Tensor, Tensor]:
+    """The projection's own distance :math:`d(p, \\mathrm{ref})`, as ``(mean_part, cov_part)``.
+
+    Used for the trust-region regression loss :math:`d(p, \\mathrm{sg}(\\tilde p))` (SPEC §4).
+    """
+    return (
+        mean_distance(kind, loc, ref_loc, ref_scale, cov_type),
+        cov_distance(kind, scale, ref_scale, cov_type),
+    )
+
+
+def gaussian_entropy(scale: Tensor, cov_type: str = "diag") -> Tensor:
+    """Differential entropy :math:`\\tfrac k2(1 + \\log 2\\pi) + \\tfrac12\\log|\\Sigma|`."""
+    k = scale.shape[-1]
+    return 0.5 * k * (1.0 + math.log(2 * math.pi)) + 0.5 * _logdet(scale, cov_type)
+
+
+# --------------------------------------------------------------------------------------
+# Projections
+# --------------------------------------------------------------------------------------
+def project_mean(
+    kind: str,
+    loc: Tensor,
+    old_loc: Tensor,
+    old_scale: Tensor,
+    bound: Tensor | float,
+    cov_type: str,
+) -> Tensor:
+    """Mean projection shared by every kind.
+
+    If :math:`d_\\mu > \\epsilon_\\mu`: :math:`\\omega = \\sqrt{d_\\mu/\\epsilon_\\mu} - 1`,
+    :math:`\\tilde\\mu = (\\mu + \\omega\\mu_o)/(1 + \\omega)`; otherwise :math:`\\tilde\\mu = \\mu`.
+    """
+    dist = mean_distance(kind, loc, old_loc, old_scale, cov_type)
+    active = dist > bound
+    omega = _safe_ratio_sqrt(dist, bound, active).unsqueeze(-1)
+    projected = (loc + omega * old_loc) / (1.0 + omega)
+    return torch.where(active.unsqueeze(-1), projected, loc)
+
+
+def _interpolate(x: Tensor, old_x: Tensor, eta: Tensor, cov_type: str) -> Tensor:
+    eta = eta.unsqueeze(-1) if cov_type == "diag" else eta[..., None, None]
+    return (x + eta * old_x) / (1.0 + eta)
+
+
+def _select(active: Tensor, projected: Tensor, original: Tensor, cov_type: str) -> Tensor:
+    mask = active.unsqueeze(-1) if cov_type == "diag" else active[..., None, None]
+    return torch.where(mask, projected, original)
+
+
+def _project_frobenius(scale, old_scale, bound, cov_type):
+    dist = cov_distance("frobenius", scale, old_scale, cov_type)
+    active = dist > bound
+    eta = _safe_ratio_sqrt(dist, bound, active)
+    cov = _interpolate(_covariance(scale, cov_type), _covariance(old_scale, cov_type), eta, cov_type)
+    projected = cov.sqrt() if cov_type == "diag" else torch.linalg.cholesky(cov)
+    return _select(active, projected, scale, cov_type)
+
+
+def _project_w2(scale, old_scale, bound, cov_type):
+    dist = cov_distance("w2", scale, old_scale, cov_type)
+    active = dist > bound
+    eta = _safe_ratio_sqrt(dist, bound, active)
+    if cov_type == "diag":
+        projected = _interpolate(scale, old_scale, eta, cov_type)
+    else:
+        root, old_root = _sqrt_pair(scale, old_scale)
+        proj_root = _interpolate(root, old_root, eta, cov_type)
+        projected = torch.linalg.cholesky(proj_root @ proj_root.transpose(-1, -2))
+    return _select(active, projected, scale, cov_type)
+
+
+# KL covariance projection --------------------------------------------------------------
+# In the basis whitened by Sigma_o, the covariance has eigenvalues m_i, and the projected
+# covariance Sigma~^-1 = (eta Sigma_o^-1 + Sigma^-1) / (eta + 1) has eigenvalues
+#     s_i(eta) = (eta + 1) m_i / (eta m_i + 1),   s_i - 1 = (m_i - 1) / (eta m_i + 1),
+# so KL_cov(eta) = 1/2 sum_i (s_i - 1 - log s_i) is a 1-D monotone function per state.
+def _kl_cov_of_eta(eigs: Tensor, eta: Tensor) -> tuple[Tensor, Tensor]:
+    """``KL_cov(eta)`` and its derivative ``dKL/deta`` from whitened eigenvalues."""
+    eta = eta.unsqueeze(-1)
+    denom = eta * eigs + 1.0
+    excess = (eigs - 1.0) / denom  # s - 1, free of cancellation
+    kl = 0.5 * (excess - torch.log1p(excess)).sum(-1)
+    # ds/deta = m (1 - m) / (eta m + 1)^2 and d/ds (s - 1 - log s) = (s - 1) / s.
+    ds = eigs * (1.0 - eigs) / denom.square()
+    dkl = 0.5 * (excess / (1.0 + excess) * ds).sum(-1)
+    return kl, dkl
+
+
+def _solve_kl_multiplier(eigs: Tensor, bound: Tensor, iters: int) -> Tensor:
+    """Root :math:`\\eta^* \\ge 0` of ``KL_cov(eta) = bound`` by a fixed number of Newton steps.
+
+    Newton runs on :math:`\\phi(\\eta) = \\mathrm{KL}(\\eta)^{-1/2}`, which rises from
+    :math:`d^{-1/2}` at :math:`\\eta = 0` and becomes linear for large :math:`\\eta`
+    (KL ~ C / eta^2), so the iteration started at 0 converges fast over scale ratios of
+    1e-5..1e5 (15 steps reach float64 precision). A fixed count keeps shapes and control
+    flow static: no host sync, compilable, CUDA-graph safe.
+    """
+    eta = torch.zeros(eigs.shape[:-1], dtype=eigs.dtype, device=eigs.device)
+    target = bound.rsqrt()
+    for _ in range(iters):
+        kl, dkl = _kl_cov_of_eta(eigs, eta)
+        phi = kl.clamp_min(torch.finfo(eigs.dtype).tiny).rsqrt()
+        dphi = -0.5 * phi.pow(3) * dkl
+        dphi = torch.where(dphi > 0, dphi, torch.ones_like(dphi))  # inactive rows: no step
+        eta = (eta + (target - phi) / dphi).clamp_min(0.0)
+    return eta
+
+
+def _whitened_eigenvalues(scale: Tensor, old_scale: Tensor, cov_type: str) -> Tensor:
+    if cov_type == "diag":
+        return (scale / old_scale).square()
+    whitened = torch.linalg.solve_triangular(old_scale, scale, upper=False)
+    return torch.linalg.eigvalsh(whitened @ whitened.transpose(-1, -2))
+
+
+def _kl_rebuild(scale: Tensor, old_scale: Tensor, eta: Tensor, cov_type: str) -> Tensor:
+    """Square-root parameter of :math:`\\tilde\\Sigma = (\\eta+1)(\\eta\\Sigma_o^{-1} + \\Sigma^{-1})^{-1}`."""
+    if cov_type == "diag":
+        e = eta.unsqueeze(-1)
+        precision = e / old_scale.square() + scale.square().reciprocal()
+        return ((e + 1.0) / precision).sqrt()
+    e = eta[..., None, None]
+    precision = e * torch.cholesky_inverse(old_scale) + torch.cholesky_inverse(scale)
+    cov = (e + 1.0) * torch.cholesky_inverse(torch.linalg.cholesky(precision))
+    return torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2)))
+
+
+def kl_cov_multiplier(
+    scale: Tensor, old_scale: Tensor, bound: Tensor, cov_type: str, iters: int = 15
+) -> tuple[Tensor, Tensor]:
+    """Differentiable Lagrange multiplier :math:`\\eta` of the KL covariance projection.
+
+    :math:`\\eta^*` is found without gradient; one implicit-function correction
+    :math:`\\eta = \\eta^* - (\\mathrm{KL}(\\eta^*, \\Sigma) - \\mathrm{sg}[\\cdot]) /
+    \\mathrm{sg}(\\partial\\mathrm{KL}/\\partial\\eta)` leaves the value at :math:`\\eta^*` and
+    gives exactly :math:`d\\eta/d\\Sigma` at the root (SPEC §5).
+
+    Returns:
+        ``(eta, active)``: ``eta`` is 0 where the bound already holds (``active`` False).
+    """
+    with torch.no_grad():
+        # The 1-D solve runs in float64: in float32, s - 1 - log s loses the digits the
+        # 1e-4 relative tolerance on the bound needs.
+        eigs = _whitened_eigenvalues(scale.detach(), old_scale.detach(), cov_type).double()
+        bound64 = torch.as_tensor(bound, dtype=torch.float64, device=eigs.device)
+        dist, _ = _kl_cov_of_eta(eigs, torch.zeros(eigs.shape[:-1], dtype=eigs.dtype, device=eigs.device))
+        active = dist > bound64
+        eta_star = _solve_kl_multiplier(eigs, bound64.expand_as(dist), iters)
+        eta_star = torch.where(active, eta_star, torch.zeros_like(eta_star))
+        _, slope = _kl_cov_of_eta(eigs, eta_star)
+        slope = torch.where(active & (slope < 0), slope, -torch.ones_like(slope))
+        eta_star = eta_star.to(scale.dtype)
+        slope = slope.to(scale.dtype)
+    proj = _kl_rebuild(scale, old_scale.detach(), eta_star, cov_type)
+    kl = cov_distance("kl", proj, old_scale.detach(), cov_type)
+    eta = eta_star - (kl - kl.detach()) / slope
+    return torch.where(active, eta, torch.zeros_like(eta)), active
+
+
+def _project_kl(scale, old_scale, bound, cov_type, iters):
+    eta, active = kl_cov_multiplier(scale, old_scale, bound, cov_type, iters)
+    # The implicit correction above differentiates eta w.r.t. Sigma only: the solve treats
+    # Sigma_o as a constant, as the reference policy is a target copy (SPEC §2).
+    projected = _kl_rebuild(scale, old_scale, eta, cov_type)
+    return _select(active, projected, scale, cov_type)
+
+
+def project(
+    kind: str,
+    loc: Tensor,
+    scale: Tensor,
+    old_loc: Tensor,
+    old_scale: Tensor,
+    mean_bound: Tensor | float,
+    cov_bound: Tensor | float,
+    cov_type: str = "diag",
+    kl_iters: int = 15,
+) -> tuple[Tensor, Tensor]:
+    """Project :math:`(\\mu, \\Sigma)` onto the trust region around :math:`(\\mu_o, \\Sigma_o)`.
+
+    Mean and covariance decouple (SPEC §5): the returned ``(proj_loc, proj_scale)`` satisfies
+    :math:`d_\\mu(\\tilde\\mu, \\mu_o) \\le \\epsilon_\\mu` and
+    :math:`d_\\Sigma(\\tilde\\Sigma, \\Sigma_o) \\le \\epsilon_\\Sigma`, with equality where the
+    input violated the bound, and is the input itself (identity Jacobian) where it did not.
+    The old parameters are treated as constants.
+    """
+    old_loc, old_scale = old_loc.detach(), old_scale.detach()
+    proj_loc = project_mean(kind, loc, old_loc, old_scale, mean_bound, cov_type)
+    if kind == "kl":
+        bound = torch.as_tensor(cov_bound, dtype=scale.dtype, device=scale.device)
+        proj_scale = _project_kl(scale, old_scale, bound, cov_type, kl_iters)
+    elif kind == "w2":
+        proj_scale = _project_w2(scale, old_scale, cov_bound, cov_type)
+    else:
+        proj_scale = _project_frobenius(scale, old_scale, cov_bound, cov_type)
+    return proj_loc, proj_scale

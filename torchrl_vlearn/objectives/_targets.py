@@ -1,0 +1,147 @@
+"""Importance weights and critic targets of Vlearn, as pure tensor functions.
+
+Nothing here knows about tensordicts or keys: :class:`~torchrl_vlearn.objectives.VLearnLoss`
+reads the entries and calls these functions, and tests and benchmarks call them directly.
+Shapes are the batch shape throughout (no trailing singleton dimension).
+
+See SPEC §3 for the critic and §4 for the actor.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch import Tensor
+from torch.distributions import (
+    Distribution,
+    Independent,
+    kl_divergence,
+    MultivariateNormal,
+    Normal,
+)
+
+__all__ = [
+    "clip_fraction",
+    "effective_sample_size",
+    "gaussian_entropy",
+    "gaussian_kl",
+    "importance_weights",
+    "one_step_target",
+]
+
+
+def importance_weights(log_prob: Tensor, behaviour_log_prob: Tensor, clip: float) -> Tensor:
+    r"""Truncated importance weights :math:`\min(\exp(\log\pi - \log b), \epsilon_\rho)`.
+
+    The log-ratio is clamped at :math:`\log\epsilon_\rho` *before* the exponential, so a
+    log-ratio of hundreds gives exactly ``clip`` instead of ``inf`` (and ``inf * 0`` never
+    reaches the backward pass). The result equals ``min(exp(log_ratio), clip)`` in value and
+    gradient: both are constant where the weight is clipped.
+
+    Args:
+        log_prob (Tensor): :math:`\log\pi(a|s)` of the stored actions; may require grad.
+        behaviour_log_prob (Tensor): :math:`\log b(a|s)` stored at collection time.
+        clip (float): :math:`\epsilon_\rho > 0`.
+
+    Returns:
+        The weights, with the shape of ``log_prob``.
+    """
+    log_ratio = log_prob - behaviour_log_prob
+    return torch.exp(torch.clamp(log_ratio, max=math.log(clip)))
+
+
+def clip_fraction(log_prob: Tensor, behaviour_log_prob: Tensor, clip: float) -> Tensor:
+    """Fraction of the samples whose importance weight is truncated at ``clip``."""
+    clipped = (log_prob - behaviour_log_prob) > math.log(clip)
+    return clipped.to(log_prob.dtype).mean()
+
+
+def effective_sample_size(weights: Tensor) -> Tensor:
+    r"""Kish's effective sample size over the batch, as a fraction of the batch size.
+
+    .. math::
+        \mathrm{ESS}/K = \frac{(\sum_k \rho_k)^2}{K \sum_k \rho_k^2} \in (0, 1]
+
+    All-zero weights give ``0`` rather than ``nan``.
+    """
+    weights = weights.reshape(-1)
+    squares = (weights * weights).sum()
+    return weights.sum().square() / (weights.numel() * squares).clamp_min(
+        torch.finfo(weights.dtype).tiny
+    )
+
+
+def one_step_target(
+    reward: Tensor, next_value: Tensor, terminated: Tensor, gamma: float | Tensor
+) -> Tensor:
+    r"""The 1-step target :math:`r + \gamma (1 - \text{terminated}) V(s')`.
+
+    Only ``terminated`` masks the bootstrap: a time-limit truncation bootstraps (SPEC §3).
+    The loss itself goes through TorchRL's TD(0) estimator, which computes the same thing;
+    this function is the plain-tensor reference.
+    """
+    return reward + gamma * (~terminated.bool()).to(next_value.dtype) * next_value
+
+
+def _gaussian(loc: Tensor, scale: Tensor, full: bool) -> Distribution:
+    # validate_args=False: the constraint checks are a host sync and a graph break under
+    # torch.compile, and the parameters come from the actor, not from the user.
+    if full:
+        return MultivariateNormal(loc, scale_tril=scale, validate_args=False)
+    return Independent(Normal(loc, scale, validate_args=False), 1, validate_args=False)
+
+
+def gaussian_kl(
+    loc: Tensor, scale: Tensor, ref_loc: Tensor, ref_scale: Tensor, *, full: bool
+) -> Tensor:
+    r"""Per-state :math:`\mathrm{KL}(\mathcal N(\mu, \Sigma) \,\|\, \mathcal N(\mu_r, \Sigma_r))`.
+
+    Args:
+        loc, scale: the first Gaussian; ``scale`` is the std vector, or the Cholesky factor
+            if ``full``.
+        ref_loc, ref_scale: the reference Gaussian, same parametrisation.
+        full (bool): whether ``scale`` is a Cholesky factor.
+
+    Returns:
+        The divergence, of the batch shape (``loc.shape[:-1]``).
+    """
+    return kl_divergence(_gaussian(loc, scale, full), _gaussian(ref_loc, ref_scale, full))
+
+
+def gaussian_entropy(loc: Tensor, scale: Tensor, *, full: bool) -> Tensor:
+    """Per-state entropy of a Gaussian, of the batch shape (``loc.shape[:-1]``)."""
+    return _gaussian(loc, scale, full).entropy()
+
+
+# A critic target maps (y, min_i V̄_i(s), ρ̄) to the regression target of every ensemble
+# member and the weight of its squared error, so the loss is
+# Σ_i weight · ℓ(V_i(s), target), whatever the variant (SPEC §3).
+CriticTarget = Callable[[Tensor, Tensor, Tensor], "tuple[Tensor, Tensor]"]
+
+
+def _wis_target(y: Tensor, target_value: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+    """Vlearn: the weight multiplies the whole squared error, ``ρ̄ (V - y)²``."""
+    return y, weight
+
+
+def _vtrace_target(
+    y: Tensor, target_value: Tensor, weight: Tensor
+) -> tuple[Tensor, Tensor]:
+    """1-step V-trace: regress on ``V̄(s) + ρ̄ (y - V̄(s))`` with unit weight."""
+    return target_value + weight * (y - target_value), torch.ones_like(weight)
+
+
+def _plain_target(
+    y: Tensor, target_value: Tensor, weight: Tensor
+) -> tuple[Tensor, Tensor]:
+    """No importance sampling (ρ ≡ 1): the plain TD(0) regression on ``y``."""
+    return y, torch.ones_like(weight)
+
+
+_TARGETS: dict[str, CriticTarget] = {
+    "wis": _wis_target,
+    "vtrace": _vtrace_target,
+    "none": _plain_target,
+}
