@@ -254,12 +254,11 @@ def _project_w2(scale, old_scale, bound, cov_type):
 def _kl_cov_of_eta(eigs: Tensor, eta: Tensor) -> tuple[Tensor, Tensor]:
     """``KL_cov(eta)`` and its derivative ``dKL/deta`` from whitened eigenvalues."""
     eta = eta.unsqueeze(-1)
-    denom = eta * eigs + 1.0
-    excess = (eigs - 1.0) / denom  # s - 1, free of cancellation
+    excess = (eigs - 1.0) / (eta * eigs + 1.0)  # s - 1, free of cancellation
     kl = 0.5 * (excess - torch.log1p(excess)).sum(-1)
-    # ds/deta = m (1 - m) / (eta m + 1)^2 and d/ds (s - 1 - log s) = (s - 1) / s.
-    ds = eigs * (1.0 - eigs) / denom.square()
-    dkl = 0.5 * (excess / (1.0 + excess) * ds).sum(-1)
+    # d/deta (s - 1 - log s) = (1 - 1/s) ds/deta, with ds/deta = m (1 - m) / (eta m + 1)^2,
+    # simplifies to -(s - 1)^2 / (eta + 1).
+    dkl = -0.5 * excess.square().sum(-1) / (eta.squeeze(-1) + 1.0)
     return kl, dkl
 
 

@@ -1,8 +1,9 @@
 """Importance weights and critic targets of Vlearn, as pure tensor functions.
 
-Nothing here knows about tensordicts or keys: :class:`~torchrl_vlearn.objectives.VLearnLoss`
-reads the entries and calls these functions, and tests and benchmarks call them directly.
-Shapes are the batch shape throughout (no trailing singleton dimension).
+Nothing here knows about tensordicts or keys:
+:class:`~torchrl_vlearn.objectives.VLearnLoss` reads the entries and calls these
+functions, and tests and benchmarks call them directly. Shapes are the batch shape
+throughout (no trailing singleton dimension).
 
 See SPEC §3 for the critic and §4 for the actor.
 """
@@ -32,13 +33,17 @@ __all__ = [
 ]
 
 
-def importance_weights(log_prob: Tensor, behaviour_log_prob: Tensor, clip: float) -> Tensor:
-    r"""Truncated importance weights :math:`\min(\exp(\log\pi - \log b), \epsilon_\rho)`.
+def importance_weights(
+    log_prob: Tensor, behaviour_log_prob: Tensor, clip: float
+) -> Tensor:
+    r"""Truncated weights :math:`\min(\exp(\log\pi - \log b), \epsilon_\rho)`.
 
-    The log-ratio is clamped at :math:`\log\epsilon_\rho` *before* the exponential, so a
-    log-ratio of hundreds gives exactly ``clip`` instead of ``inf`` (and ``inf * 0`` never
-    reaches the backward pass). The result equals ``min(exp(log_ratio), clip)`` in value and
-    gradient: both are constant where the weight is clipped.
+    The log-ratio is capped at :math:`\log\epsilon_\rho` *before* the exponential, so a
+    log-ratio of hundreds gives exactly ``clip`` instead of ``inf`` (and ``inf * 0``
+    never reaches the backward pass). The value is ``min(exp(log_ratio), clip)``; the
+    gradient is zero where the weight is truncated and flows where ``log_ratio <=
+    log(clip)``, the tie included: on-policy data with ``clip = 1`` has every ratio
+    exactly at the cap, and ``torch.clamp`` would zero the whole policy gradient there.
 
     Args:
         log_prob (Tensor): :math:`\log\pi(a|s)` of the stored actions; may require grad.
@@ -49,7 +54,8 @@ def importance_weights(log_prob: Tensor, behaviour_log_prob: Tensor, clip: float
         The weights, with the shape of ``log_prob``.
     """
     log_ratio = log_prob - behaviour_log_prob
-    return torch.exp(torch.clamp(log_ratio, max=math.log(clip)))
+    log_clip = math.log(clip)
+    return torch.exp(torch.where(log_ratio <= log_clip, log_ratio, log_clip))
 
 
 def clip_fraction(log_prob: Tensor, behaviour_log_prob: Tensor, clip: float) -> Tensor:
@@ -78,9 +84,9 @@ def one_step_target(
 ) -> Tensor:
     r"""The 1-step target :math:`r + \gamma (1 - \text{terminated}) V(s')`.
 
-    Only ``terminated`` masks the bootstrap: a time-limit truncation bootstraps (SPEC §3).
-    The loss itself goes through TorchRL's TD(0) estimator, which computes the same thing;
-    this function is the plain-tensor reference.
+    Only ``terminated`` masks the bootstrap: a time-limit truncation bootstraps (SPEC
+    §3). The loss itself goes through TorchRL's TD(0) estimator, which computes the same
+    thing; this function is the plain-tensor reference.
     """
     return reward + gamma * (~terminated.bool()).to(next_value.dtype) * next_value
 
@@ -96,18 +102,23 @@ def _gaussian(loc: Tensor, scale: Tensor, full: bool) -> Distribution:
 def gaussian_kl(
     loc: Tensor, scale: Tensor, ref_loc: Tensor, ref_scale: Tensor, *, full: bool
 ) -> Tensor:
-    r"""Per-state :math:`\mathrm{KL}(\mathcal N(\mu, \Sigma) \,\|\, \mathcal N(\mu_r, \Sigma_r))`.
+    r"""Per-state KL divergence between two Gaussians.
+
+    .. math::
+        \mathrm{KL}(\mathcal N(\mu, \Sigma) \,\|\, \mathcal N(\mu_r, \Sigma_r))
 
     Args:
-        loc, scale: the first Gaussian; ``scale`` is the std vector, or the Cholesky factor
-            if ``full``.
+        loc, scale: the first Gaussian; ``scale`` is the std vector, or the Cholesky
+            factor if ``full``.
         ref_loc, ref_scale: the reference Gaussian, same parametrisation.
         full (bool): whether ``scale`` is a Cholesky factor.
 
     Returns:
         The divergence, of the batch shape (``loc.shape[:-1]``).
     """
-    return kl_divergence(_gaussian(loc, scale, full), _gaussian(ref_loc, ref_scale, full))
+    return kl_divergence(
+        _gaussian(loc, scale, full), _gaussian(ref_loc, ref_scale, full)
+    )
 
 
 def gaussian_entropy(loc: Tensor, scale: Tensor, *, full: bool) -> Tensor:
@@ -121,7 +132,9 @@ def gaussian_entropy(loc: Tensor, scale: Tensor, *, full: bool) -> Tensor:
 CriticTarget = Callable[[Tensor, Tensor, Tensor], "tuple[Tensor, Tensor]"]
 
 
-def _wis_target(y: Tensor, target_value: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+def _wis_target(
+    y: Tensor, target_value: Tensor, weight: Tensor
+) -> tuple[Tensor, Tensor]:
     """Vlearn: the weight multiplies the whole squared error, ``ρ̄ (V - y)²``."""
     return y, weight
 

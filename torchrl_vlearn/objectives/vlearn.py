@@ -6,15 +6,9 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import (
-    ProbabilisticTensorDictModule,
-    ProbabilisticTensorDictSequential,
-    TensorDictModule,
-)
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torch.distributions import MultivariateNormal
-from torchrl.modules import IndependentNormal, TanhNormal
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import (
     _vmap_func,
@@ -23,6 +17,7 @@ from torchrl.objectives.utils import (
     ValueEstimators,
 )
 
+from torchrl_vlearn.objectives._checks import _as_tuple, _check_options, _gaussian_of
 from torchrl_vlearn.objectives._targets import (
     _TARGETS,
     clip_fraction,
@@ -34,152 +29,133 @@ from torchrl_vlearn.objectives._targets import (
 
 __all__ = ["VLearnLoss"]
 
-# Distribution class -> (keyword of its scale argument, whether it is a Cholesky factor).
-_GAUSSIANS = {
-    IndependentNormal: ("scale", False),
-    TanhNormal: ("scale", False),
-    MultivariateNormal: ("scale_tril", True),
-}
-_LOSS_FUNCTIONS = ("l1", "l2", "smooth_l1")
-
-
-def _last_probabilistic_module(actor) -> ProbabilisticTensorDictModule:
-    if isinstance(actor, ProbabilisticTensorDictSequential):
-        for module in reversed(list(actor.modules())):
-            if isinstance(module, ProbabilisticTensorDictModule):
-                return module
-    raise TypeError(
-        f"VLearnLoss needs a ProbabilisticActor (a ProbabilisticTensorDictSequential) as "
-        f"actor_network, got {type(actor).__name__}. Wrap the network as "
-        "ProbabilisticActor(module, in_keys=['loc', 'scale'], "
-        "distribution_class=IndependentNormal, return_log_prob=True)."
-    )
-
-
-def _gaussian_of(actor) -> tuple[type, dict, str, bool, dict[str, NestedKey]]:
-    """Reads the Gaussian family of the actor; raises if it is not one VLearnLoss projects."""
-    module = _last_probabilistic_module(actor)
-    dist_class = module.distribution_class
-    match = [cls for cls in _GAUSSIANS if isinstance(dist_class, type) and issubclass(dist_class, cls)]
-    if not match:
-        raise TypeError(
-            f"VLearnLoss projects Gaussian policies; the actor's distribution_class is "
-            f"{getattr(dist_class, '__name__', dist_class)}. Use IndependentNormal, "
-            "TanhNormal or torch.distributions.MultivariateNormal (with scale_tril)."
-        )
-    scale_kwarg, full = _GAUSSIANS[match[0]]
-    kwargs = dict(module.distribution_kwargs or {})
-    if kwargs.get("tanh_loc", False):
-        raise ValueError(
-            "VLearnLoss projects the Gaussian the actor writes at 'loc', so the "
-            "distribution must not transform it: set distribution_kwargs['tanh_loc'] "
-            "to False."
-        )
-    in_keys = dict(zip(module.dist_keys, module.in_keys))
-    if "loc" not in in_keys or scale_kwarg not in in_keys:
-        raise TypeError(
-            f"The actor's {match[0].__name__} must read 'loc' and {scale_kwarg!r} from "
-            f"the tensordict; its distribution keys are {list(in_keys)}."
-        )
-    return dist_class, kwargs, scale_kwarg, full, in_keys
+_DIAGNOSTICS = (
+    "importance_weight_mean",
+    "importance_weight_max",
+    "clip_fraction",
+    "ess",
+    "kl_projected_old",
+    "kl_current_projected",
+    "entropy",
+    "value_mean",
+    "value_target_mean",
+    "advantage_mean",
+    "advantage_std",
+)
 
 
 class VLearnLoss(LossModule):
-    r"""State-value actor-critic loss with importance weights and a trust region (Vlearn).
+    r"""State-value actor-critic loss with importance weights and a trust region.
 
-    Vlearn (Otto et al., ICLR 2025) learns only a state-value critic :math:`V(s)` from replayed
-    transitions, weighting each squared Bellman error by the truncated importance weight of the
-    stored action, and updates a Gaussian policy by an importance-weighted policy gradient
-    through a differentiable trust-region projection (TRPL). With :math:`\tilde\pi` the
-    projection of the current policy :math:`\pi_\theta` onto the trust region around the old
-    policy :math:`\pi_{old}`, and :math:`b` the behaviour policy (SPEC §2–4):
+    Vlearn (Otto et al., ICLR 2025) learns only a state-value critic :math:`V(s)` from
+    replayed transitions, weighting each squared Bellman error by the truncated
+    importance weight of the stored action, and updates a Gaussian policy by an
+    importance-weighted policy gradient through a differentiable trust-region projection
+    (TRPL). With :math:`\tilde\pi` the projection of the current policy
+    :math:`\pi_\theta` onto the trust region around the old policy :math:`\pi_{old}`,
+    and :math:`b` the behaviour policy (SPEC §2–4):
 
     .. math::
-        \bar\rho &= \min\big(\exp(\log\tilde\pi(a|s) - \log b(a|s)), \epsilon_\rho\big) \\
+        \bar\rho &= \min\big(\exp(\log\tilde\pi(a|s) - \log b(a|s)),
+            \epsilon_\rho\big) \\
         y &= r + \gamma (1 - \text{terminated}) \min_i \bar V_i(s') \\
-        \mathcal{L}_V &= \sum_i \frac{1}{K}\sum_k \bar\rho_k \big(V_i(s_k) - y_k\big)^2 \\
+        \mathcal{L}_V &= \sum_i \frac{1}{K}\sum_k
+            \bar\rho_k \big(V_i(s_k) - y_k\big)^2 \\
         \hat A &= r + \gamma (1 - \text{terminated}) \min_i V_i(s') - \min_i V_i(s) \\
-        \mathcal{L}_\pi &= -\frac{1}{K}\sum_k \rho_k \hat A_k, \qquad
-        \mathcal{L}_{TR} = \frac{\alpha_{TR}}{K}\sum_k d\big(\pi_\theta, \mathrm{sg}(\tilde\pi)\big)
+        \mathcal{L}_\pi &= -\frac{1}{K}\sum_k \rho_k \hat A_k \\
+        \mathcal{L}_{TR} &= \frac{\alpha_{TR}}{K}
+            \sum_k d\big(\pi_\theta, \mathrm{sg}(\tilde\pi)\big)
 
-    :math:`\bar\rho` is detached, :math:`\rho` carries the gradient through the projection,
-    :math:`\hat A` uses the online critics without gradient, and critic and actor see the same
-    minibatch. The old policy is the target copy of the actor's parameters
-    (``target_actor_network_params``) and the target critics are ``target_value_network_params``:
-    ``SoftUpdate(loss, tau=5e-3)`` moves both at the same rate (SPEC §2). For different rates
-    or a hard copy of the old policy every K updates, skip the updater for the actor and write
-    ``loss.target_actor_network_params.data.lerp_(loss.actor_network_params.data, tau_pi)``
-    (or ``.copy_(...)``) yourself.
+    :math:`\bar\rho` is detached, :math:`\rho` carries the gradient through the
+    projection, :math:`\hat A` uses the online critics without gradient, and critic and
+    actor see the same minibatch. The old policy is the target copy of the actor's
+    parameters (``target_actor_network_params``) and the target critics are
+    ``target_value_network_params``: ``SoftUpdate(loss, tau=5e-3)`` moves both at one
+    rate (SPEC §2). For another rate for the old policy, or a hard copy every K updates,
+    skip the updater and move each by hand:
+    ``loss.target_value_network_params.data.lerp_(loss.value_network_params.data, tau)``
+    and the same for ``target_actor_network_params`` with ``tau_pi`` (or ``.copy_``).
 
     .. note::
         ``loss_actor`` is :math:`\mathcal{L}_\pi` only; the SPEC's actor objective is
-        ``loss_actor + loss_trust_region`` (+ ``loss_entropy``), kept apart so each term can be
-        logged. Summing every ``loss_*`` entry, as TorchRL trainers do, gives the full objective.
+        ``loss_actor + loss_trust_region`` (+ ``loss_entropy``), kept apart so each term
+        can be logged. Summing every ``loss_*`` entry, as TorchRL trainers do, gives the
+        full objective.
 
     .. note::
-        For :class:`~torchrl.modules.TanhNormal` the projection acts on the pre-squash Gaussian
-        (KL is invariant under the bijection), and the ratio scores the stored action with the
-        ``TanhNormal`` built from the projected parameters. ``entropy`` (and the entropy bonus)
-        is then that of the pre-squash Gaussian, which has a closed form.
+        For :class:`~torchrl.modules.TanhNormal` the projection acts on the pre-squash
+        Gaussian (KL is invariant under the bijection), and the ratio scores the stored
+        action with the ``TanhNormal`` built from the projected parameters. ``entropy``
+        (and the entropy bonus) is then that of the pre-squash Gaussian, which has a
+        closed form.
 
     Args:
         actor_network (ProbabilisticActor): a Gaussian policy: ``IndependentNormal``,
-            ``TanhNormal`` (without ``tanh_loc``) or ``MultivariateNormal`` over ``scale_tril``.
-        value_network (TensorDictModule): writes the state value at ``state_value``. It is
-            copied ``num_value_nets`` times with fresh initialisations, as a vmapped ensemble.
+            ``TanhNormal`` (without ``tanh_loc``) or ``MultivariateNormal`` over
+            ``scale_tril``.
+        value_network (TensorDictModule): writes the state value at ``state_value``. It
+            is copied ``num_value_nets`` times with fresh initialisations, as a vmapped
+            ensemble.
 
     Keyword Args:
-        projection (TRPLProjection, optional): the trust-region projection of the current
-            policy onto the old one. ``None`` uses the current policy unprojected and no trust
-            region loss (an ablation). Defaults to ``None``.
-        num_value_nets (int, optional): :math:`N`, critics in the ensemble. Defaults to ``2``.
+        projection (TRPLProjection, optional): the trust-region projection of the
+            current policy onto the old one. ``None`` uses the current policy
+            unprojected and no trust region loss (an ablation). Defaults to ``None``.
+        num_value_nets (int, optional): :math:`N`, critics in the ensemble. Defaults to
+            ``2``.
         critic_loss (str, optional): ``"wis"`` (Vlearn), ``"vtrace"`` (1-step V-trace,
-            regressing on :math:`\min_i\bar V_i(s) + \bar\rho(y - \min_i\bar V_i(s))`) or ``"none"``
-            (:math:`\rho \equiv 1`). Defaults to ``"wis"``.
+            regressing on :math:`\min_i\bar V_i(s) + \bar\rho(y - \min_i\bar V_i(s))`)
+            or ``"none"`` (:math:`\rho \equiv 1`). Defaults to ``"wis"``.
         ratio_clip (float, optional): :math:`\epsilon_\rho`. Defaults to ``1.0``.
         trust_region_coef (float, optional): :math:`\alpha_{TR}`. Defaults to ``1.0``.
-        advantage_normalization (bool, optional): standardise :math:`\hat A` over the batch.
-            Defaults to ``False``.
+        advantage_normalization (bool, optional): standardise :math:`\hat A` over the
+            batch. Defaults to ``False``.
         entropy_coef (float, optional): weight of the bonus ``loss_entropy`` :math:`=
             -c\,H(\tilde\pi)`; the entry exists only if positive. Defaults to ``0.0``.
-        loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"`` for the critic.
-            Defaults to ``"l2"``.
-        reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"`` (losses keep the batch
-            shape; diagnostics stay scalars). Defaults to ``"mean"``.
+        loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"`` for the
+            critic. Defaults to ``"l2"``.
+        reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"`` (losses keep the
+            batch shape; diagnostics stay scalars). Defaults to ``"mean"``.
         deactivate_vmap (bool, optional): run the ensemble in a Python loop instead of
             :func:`torch.vmap`. Defaults to ``False``.
         use_prioritized_weights (bool or str, optional): weight the reduction by
-            ``priority_weight`` when present (``"auto"`` or ``True``). Defaults to ``"auto"``.
-        check_inputs (bool, optional): check that rewards and behaviour log-probs are finite.
-            The check syncs with the device, so it is skipped under :func:`torch.compile`;
-            turn it off for eager GPU speed. Defaults to ``True``.
+            ``priority_weight`` when present (``"auto"`` or ``True``). Defaults to
+            ``"auto"``.
+        check_inputs (bool, optional): check that rewards and behaviour log-probs are
+            finite. The check syncs with the device, so it is skipped under
+            :func:`torch.compile`; turn it off for eager GPU speed. Defaults to
+            ``True``.
 
     Returns:
-        :meth:`forward` returns a batch-less TensorDict with ``loss_critic``, ``loss_actor``,
-        ``loss_trust_region`` (and ``loss_entropy``), and the detached diagnostics listed in
-        :attr:`out_keys`. It writes the per-sample ``td_error`` into the input batch.
+        :meth:`forward` returns a batch-less TensorDict with ``loss_critic``,
+        ``loss_actor``, ``loss_trust_region`` (and ``loss_entropy``), and the detached
+        diagnostics listed in :attr:`out_keys`. It writes the per-sample ``td_error``
+        into the input batch.
 
     Raises:
         TypeError: if the actor is not a ProbabilisticActor over a supported Gaussian.
-        ValueError: for an unknown ``critic_loss``, ``loss_function`` or ``reduction``, a
-            non-positive ``ratio_clip``, or a projection of the wrong covariance type.
+        ValueError: for an unknown ``critic_loss``, ``loss_function`` or ``reduction``,
+            a non-positive ``ratio_clip``, or a projection of the wrong covariance type.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
-        >>> from torchrl.modules import IndependentNormal, MLP, ProbabilisticActor, ValueOperator
+        >>> from torchrl.modules import IndependentNormal, MLP, ProbabilisticActor
+        >>> from torchrl.modules import ValueOperator
         >>> from torchrl.objectives import SoftUpdate
         >>> from torchrl_vlearn.objectives import VLearnLoss
         >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
         <torch._C.Generator object at ...>
         >>> actor = ProbabilisticActor(
         ...     TensorDictModule(
-        ...         torch.nn.Sequential(MLP(in_features=3, out_features=4), NormalParamExtractor()),
+        ...         torch.nn.Sequential(MLP(in_features=3, out_features=4),
+        ...                             NormalParamExtractor()),
         ...         in_keys=["observation"], out_keys=["loc", "scale"]),
         ...     in_keys=["loc", "scale"], distribution_class=IndependentNormal,
         ...     return_log_prob=True)
-        >>> critic = ValueOperator(MLP(in_features=3, out_features=1), in_keys=["observation"])
+        >>> critic = ValueOperator(MLP(in_features=3, out_features=1),
+        ...                        in_keys=["observation"])
         >>> loss = VLearnLoss(actor, critic)
         >>> loss.make_value_estimator(gamma=0.99)  # doctest: +ELLIPSIS
         VLearnLoss(...)
@@ -189,7 +165,7 @@ class VLearnLoss(LossModule):
         ...     done=torch.zeros(8, 1, dtype=torch.bool),
         ...     terminated=torch.zeros(8, 1, dtype=torch.bool), batch_size=[8])
         >>> batch["action_log_prob"] = batch["action_log_prob"].detach()
-        >>> updater = SoftUpdate(loss, tau=5e-3)  # moves the critics' targets and pi_old
+        >>> updater = SoftUpdate(loss, tau=5e-3)  # moves V targets and pi_old
         >>> out = loss(batch)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_actor', 'loss_critic', 'loss_trust_region']
@@ -209,27 +185,28 @@ class VLearnLoss(LossModule):
         Attributes:
             action (NestedKey): the stored action. Adopted from the actor; defaults to
                 ``"action"``.
-            behaviour_log_prob (NestedKey): :math:`\\log b(a|s)`, written at collection time by
-                ``ProbabilisticActor(..., return_log_prob=True)``. Adopted from the actor;
-                defaults to ``"action_log_prob"``.
+            behaviour_log_prob (NestedKey): :math:`\\log b(a|s)`, written at collection
+                time by ``ProbabilisticActor(..., return_log_prob=True)``. Adopted from
+                the actor; defaults to ``"action_log_prob"``.
             value (NestedKey): where the value network writes :math:`V(s)`. Defaults to
                 ``"state_value"``.
             reward (NestedKey): the reward, under ``"next"``. Defaults to ``"reward"``.
             done (NestedKey): the done flag, under ``"next"``. Defaults to ``"done"``.
             terminated (NestedKey): the flag that stops bootstrapping, under ``"next"``.
                 Defaults to ``"terminated"``.
-            priority (NestedKey): where the per-sample TD error is written for prioritized
-                replay. Defaults to ``"td_error"``.
+            priority (NestedKey): where the per-sample TD error is written for
+                prioritized replay. Defaults to ``"td_error"``.
             priority_weight (NestedKey): the importance weights of prioritized replay.
                 Defaults to ``"priority_weight"``.
             loc (NestedKey): where the actor writes its mean. Adopted from the actor;
                 defaults to ``"loc"``.
-            scale (NestedKey): where the actor writes its std (or Cholesky factor). Adopted
-                from the actor; defaults to ``"scale"``.
+            scale (NestedKey): where the actor writes its std (or Cholesky factor).
+                Adopted from the actor; defaults to ``"scale"``.
             old_loc, old_scale, proj_loc, proj_scale (NestedKey): the old and projected
                 parameters in the output of :meth:`policy_params`, never in the batch.
-                Default to ``"old_loc"``, ``"old_scale"``, ``"proj_loc"``, ``"proj_scale"``
-                (``"old_scale_tril"``, ``"proj_scale_tril"`` for a full covariance).
+                Default to ``"old_loc"``, ``"old_scale"``, ``"proj_loc"``,
+                ``"proj_scale"`` (``"old_scale_tril"``, ``"proj_scale_tril"`` for a full
+                covariance).
             proj_log_prob (NestedKey): :math:`\\log\\tilde\\pi(a|s)` in the output of
                 :meth:`policy_params`. Defaults to ``"proj_log_prob"``.
         """
@@ -281,16 +258,22 @@ class VLearnLoss(LossModule):
     ) -> None:
         self._in_keys = None
         self._out_keys = None
-        dist_class, dist_kwargs, scale_kwarg, full, dist_in_keys = _gaussian_of(actor_network)
-        _check_options(critic_loss, ratio_clip, loss_function, reduction, num_value_nets)
+        dist_class, dist_kwargs, scale_kwarg, full, dist_in_keys = _gaussian_of(
+            actor_network
+        )
+        _check_options(
+            critic_loss, ratio_clip, loss_function, reduction, num_value_nets
+        )
         if projection is not None and (projection.cov_type == "full") != full:
             raise ValueError(
                 f"The projection has cov_type={projection.cov_type!r} but the actor's "
-                f"{dist_class.__name__} has a {'full' if full else 'diagonal'} covariance; "
-                f"build it with cov_type={'full' if full else 'diag'!r}."
+                f"{dist_class.__name__} has a {'full' if full else 'diagonal'} "
+                f"covariance; build it with cov_type={'full' if full else 'diag'!r}."
             )
         super().__init__()
-        self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
+        self.convert_to_functional(
+            actor_network, "actor_network", create_target_params=True
+        )
         self.convert_to_functional(
             value_network,
             "value_network",
@@ -334,11 +317,11 @@ class VLearnLoss(LossModule):
         )
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
-        """Builds the 1-step TD(0) estimator of the targets (``gamma`` defaults to ``0.99``).
+        """Builds the 1-step TD(0) estimator of the targets; ``gamma`` defaults to 0.99.
 
-        Only :attr:`ValueEstimators.TD0 <torchrl.objectives.utils.ValueEstimators.TD0>` is
-        supported: Vlearn uses 1-step targets on purpose (SPEC §3). It bootstraps through
-        ``("next", "truncated")`` and masks only ``("next", "terminated")``.
+        Only :attr:`ValueEstimators.TD0 <torchrl.objectives.utils.ValueEstimators.TD0>`
+        is supported: Vlearn uses 1-step targets on purpose (SPEC §3). It bootstraps
+        through ``("next", "truncated")`` and masks only ``("next", "terminated")``.
         """
         value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
         if value_type is None:
@@ -390,7 +373,7 @@ class VLearnLoss(LossModule):
         self._out_keys = values
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Computes every loss and diagnostic on one minibatch; writes ``td_error`` into it."""
+        """All losses and diagnostics of one minibatch; writes its ``td_error``."""
         self._check_batch(tensordict)
         policy = self.policy_params(tensordict)
         values = self.value_predictions(tensordict)
@@ -398,36 +381,48 @@ class VLearnLoss(LossModule):
         loss_actor, actor_meta = self.actor_loss(tensordict, policy, values)
         loss_tr, _ = self.trust_region_loss(tensordict, policy)
         tensordict.set(self.tensor_keys.priority, critic_meta["td_error"])
-        out = {"loss_critic": loss_critic, "loss_actor": loss_actor, "loss_trust_region": loss_tr}
+        out = {
+            "loss_critic": loss_critic,
+            "loss_actor": loss_actor,
+            "loss_trust_region": loss_tr,
+        }
         if self._use_entropy:
             out["loss_entropy"] = self.entropy_loss(tensordict, policy)[0]
-        out.update(self._diagnostics(tensordict, policy, values, critic_meta, actor_meta))
+        out.update(
+            self._diagnostics(tensordict, policy, values, critic_meta, actor_meta)
+        )
         return TensorDict(out, batch_size=[])
 
     def policy_params(self, tensordict: TensorDictBase) -> TensorDictBase:
-        r"""The current, old and projected Gaussian parameters and :math:`\log\tilde\pi(a|s)`.
+        r"""Current, old, projected Gaussian parameters; :math:`\log\tilde\pi(a|s)`.
 
         The actor runs once with its parameters and once, without gradient, with the old
         ones, on a selection of the batch: the batch itself is not written (``get_dist``
         would overwrite stored ``loc``/``scale``, SPEC §6).
 
         Returns:
-            A TensorDict of the batch shape with the entries ``loc``, ``scale``, ``old_loc``,
-            ``old_scale``, ``proj_loc``, ``proj_scale`` and ``proj_log_prob`` (as named in
-            :attr:`tensor_keys`); all but the old ones carry gradient.
+            A TensorDict of the batch shape with the entries ``loc``, ``scale``,
+            ``old_loc``, ``old_scale``, ``proj_loc``, ``proj_scale`` and
+            ``proj_log_prob`` (as named in :attr:`tensor_keys`); all but the old ones
+            carry gradient.
         """
         keys = self.tensor_keys
         obs = tensordict.select(*self.actor_network.in_keys, strict=False)
         with self.actor_network_params.to_module(self.actor_network):
             current = self.actor_network.get_dist_params(obs.copy())
-        with torch.no_grad(), self.target_actor_network_params.to_module(self.actor_network):
+        with (
+            torch.no_grad(),
+            self.target_actor_network_params.to_module(self.actor_network),
+        ):
             old = self.actor_network.get_dist_params(obs.copy())
         loc, scale = current.get(keys.loc), current.get(keys.scale)
         old_loc, old_scale = old.get(keys.loc), old.get(keys.scale)
         if self.projection is None:
             proj_loc, proj_scale = loc, scale
         else:
-            proj_loc, proj_scale = self.projection.project(loc, scale, old_loc, old_scale)
+            proj_loc, proj_scale = self.projection.project(
+                loc, scale, old_loc, old_scale
+            )
         dist = self._dist_class(
             loc=proj_loc, **{self._scale_kwarg: proj_scale}, **self._dist_kwargs
         )
@@ -440,14 +435,14 @@ class VLearnLoss(LossModule):
         return TensorDict(params, batch_size=tensordict.batch_size)
 
     def value_predictions(self, tensordict: TensorDictBase) -> dict[str, Tensor]:
-        """Ensemble values at ``s`` and ``s'``, online and target, each of shape ``[N, *batch]``.
+        """Ensemble values at ``s`` and ``s'``, online and target, as ``[N, *batch]``.
 
         One vmapped call per parameter set on the concatenation of ``s`` and ``s'``.
 
         Returns:
-            ``value`` (online at ``s``, with gradient), ``next_value`` (online at ``s'``),
-            ``target_value`` and ``target_next_value`` (target networks); all but ``value``
-            are detached.
+            ``value`` (online at ``s``, with gradient), ``next_value`` (online at
+            ``s'``), ``target_value`` and ``target_next_value`` (target networks); all
+            but ``value`` are detached.
         """
         in_keys = self.value_network.in_keys
         states = torch.cat(
@@ -501,7 +496,11 @@ class VLearnLoss(LossModule):
         loss = (scale * error).sum(0)
         td_error = (value.detach() - target).abs().max(0).values
         loss = self._reduce_loss(loss, tensordict, weights=self._priority(tensordict))
-        return loss, {"td_error": td_error, "importance_weight": weight, "value_target": y}
+        return loss, {
+            "td_error": td_error,
+            "importance_weight": weight,
+            "value_target": y,
+        }
 
     def actor_loss(
         self,
@@ -511,8 +510,9 @@ class VLearnLoss(LossModule):
     ) -> tuple[Tensor, dict[str, Tensor]]:
         r"""The importance-weighted policy gradient through the projection (SPEC §4).
 
-        :math:`-\rho\hat A` per sample, reduced; the advantage comes from the online critics
-        without gradient, :math:`\rho` carries the gradient of :math:`\log\tilde\pi(a|s)`.
+        :math:`-\rho\hat A` per sample, reduced; the advantage comes from the online
+        critics without gradient, :math:`\rho` carries the gradient of
+        :math:`\log\tilde\pi(a|s)`.
 
         Returns:
             The reduced loss and ``{"advantage"}`` (per sample, before normalisation).
@@ -540,10 +540,12 @@ class VLearnLoss(LossModule):
     def trust_region_loss(
         self, tensordict: TensorDictBase, policy: TensorDictBase | None = None
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        r""":math:`\alpha_{TR}\, d(\pi_\theta, \mathrm{sg}(\tilde\pi))` per sample, reduced (SPEC §4).
+        r"""Trust-region loss :math:`\alpha_{TR} d(\pi_\theta, \mathrm{sg}(\tilde\pi))`.
 
-        :math:`d` is the projection's own mean + covariance distance. Without a projection
-        the loss is zero (and has no gradient).
+        Per sample, reduced (SPEC §4).
+
+        :math:`d` is the projection's own mean + covariance distance. Without a
+        projection the loss is zero (and has no gradient).
         """
         policy = self.policy_params(tensordict) if policy is None else policy
         keys = self.tensor_keys
@@ -583,7 +585,7 @@ class VLearnLoss(LossModule):
         )
 
     def _bootstrap(self, tensordict: TensorDictBase, next_value: Tensor) -> Tensor:
-        """:math:`r + \\gamma (1 - \\text{terminated}) V(s')` through the TD(0) estimator."""
+        """``r + gamma (1 - terminated) V(s')`` through the TD(0) estimator."""
         reward = tensordict.get(("next", self.tensor_keys.reward))
         next_value = next_value.reshape(reward.shape)
         target = self.value_estimator.value_estimate(tensordict, next_value=next_value)
@@ -609,7 +611,9 @@ class VLearnLoss(LossModule):
             "importance_weight_max": weight.max(),
             "clip_fraction": clip_fraction(log_prob, behaviour, self.ratio_clip),
             "ess": effective_sample_size(weight),
-            "kl_projected_old": gaussian_kl(proj_loc, proj_scale, *old, full=full).mean(),
+            "kl_projected_old": gaussian_kl(
+                proj_loc, proj_scale, *old, full=full
+            ).mean(),
             "kl_current_projected": gaussian_kl(
                 loc, scale, proj_loc, proj_scale, full=full
             ).mean(),
@@ -621,20 +625,20 @@ class VLearnLoss(LossModule):
         }
 
     def _check_batch(self, tensordict: TensorDictBase) -> None:
-        """Structural checks (always; they compile) and value checks (eager, optional)."""
+        """Structural checks (always; they compile), value checks (eager, opt-out)."""
         keys = self.tensor_keys
         behaviour = tensordict.get(keys.behaviour_log_prob, None)
         if behaviour is None:
             raise KeyError(
-                f"VLearnLoss needs the behaviour log-prob at {keys.behaviour_log_prob!r}; "
-                "the batch has none. Collect with ProbabilisticActor(..., "
-                "return_log_prob=True), and give random warm-up actions their real density "
-                "(uniform: -sum(log(high - low)))."
+                f"VLearnLoss needs the behaviour log-prob at "
+                f"{keys.behaviour_log_prob!r}; the batch has none. Collect with "
+                "ProbabilisticActor(..., return_log_prob=True), and give random "
+                "warm-up actions their real density (uniform: -sum(log(high - low)))."
             )
         if behaviour.requires_grad:
             raise ValueError(
-                f"The behaviour log-prob at {keys.behaviour_log_prob!r} requires grad: it "
-                "must be a constant stored at collection time. Collect under "
+                f"The behaviour log-prob at {keys.behaviour_log_prob!r} requires grad: "
+                "it must be a constant stored at collection time. Collect under "
                 "torch.no_grad() or store it with .detach()."
             )
         for key in (keys.action, *self.value_network.in_keys):
@@ -644,8 +648,9 @@ class VLearnLoss(LossModule):
         for key in needed:
             if tensordict.get(("next", *_as_tuple(key)), None) is None:
                 raise KeyError(
-                    f"VLearnLoss needs ('next', {key!r}) in the batch; it is missing. Store "
-                    "whole transitions (the collector's output, with its 'next' entries)."
+                    f"VLearnLoss needs ('next', {key!r}) in the batch; it is missing. "
+                    "Store whole transitions (the collector's output, with its 'next' "
+                    "entries)."
                 )
         if self.check_inputs and not torch.compiler.is_compiling():
             for key in (keys.behaviour_log_prob, ("next", keys.reward)):
@@ -654,37 +659,3 @@ class VLearnLoss(LossModule):
                         f"The batch has non-finite values at {key!r}. Check the "
                         "collector (a zero-density behaviour action gives -inf)."
                     )
-
-
-_DIAGNOSTICS = (
-    "importance_weight_mean",
-    "importance_weight_max",
-    "clip_fraction",
-    "ess",
-    "kl_projected_old",
-    "kl_current_projected",
-    "entropy",
-    "value_mean",
-    "value_target_mean",
-    "advantage_mean",
-    "advantage_std",
-)
-
-
-def _as_tuple(key: NestedKey) -> tuple[str, ...]:
-    return key if isinstance(key, tuple) else (key,)
-
-
-def _check_options(critic_loss, ratio_clip, loss_function, reduction, num_value_nets):
-    if critic_loss not in _TARGETS:
-        raise ValueError(f"critic_loss={critic_loss!r}; choose one of {sorted(_TARGETS)}.")
-    if not ratio_clip > 0:
-        raise ValueError(f"ratio_clip={ratio_clip!r}; the truncation level must be > 0.")
-    if loss_function not in _LOSS_FUNCTIONS:
-        raise ValueError(
-            f"loss_function={loss_function!r}; choose one of {list(_LOSS_FUNCTIONS)}."
-        )
-    if reduction not in ("mean", "sum", "none"):
-        raise ValueError(f"reduction={reduction!r}; choose 'mean', 'sum' or 'none'.")
-    if num_value_nets < 1:
-        raise ValueError(f"num_value_nets={num_value_nets!r}; use at least 1 critic.")
