@@ -117,8 +117,8 @@ class RandomActionLogProb(TrainerHookBase):
         >>> batch = TensorDict(
         ...     scale=torch.tensor([[0.0], [0.5]]), action_log_prob=torch.tensor([0.0, -1.3]),
         ...     batch_size=[2])
-        >>> hook(batch)["action_log_prob"].tolist()
-        [-2.0, -1.2999999523162842]
+        >>> [round(x, 2) for x in hook(batch)["action_log_prob"].tolist()]
+        [-2.0, -1.3]
     """
 
     def __init__(
@@ -190,7 +190,9 @@ def _param_groups(loss_module: nn.Module, optimizer: torch.optim.Optimizer):
     return {k: v for k, v in groups.items() if v}
 
 
-def _clip(params: Iterable[Tensor], clip_grad_norm: bool, clip_norm: float | None) -> Tensor:
+def _clip(
+    params: Iterable[Tensor], clip_grad_norm: bool, clip_norm: float | None
+) -> Tensor:
     params = [p for p in params if p.grad is not None]
     if not params:
         return torch.zeros(())
@@ -250,7 +252,9 @@ class VLearnOptimizationStepper(OptimizationStepper):
         if self._groups is None:
             self._groups = _param_groups(trainer.loss_module, trainer.optimizer)
         norms = {
-            f"grad_norm_{name}": _clip(params, trainer.clip_grad_norm, trainer.clip_norm)
+            f"grad_norm_{name}": _clip(
+                params, trainer.clip_grad_norm, trainer.clip_norm
+            )
             for name, params in self._groups.items()
         }
         trainer.optimizer.step()

@@ -92,7 +92,7 @@ class VLearnTrainer(Trainer):
 
     Keyword Args:
         optim_steps_per_batch (int, optional): gradient steps per collected batch.
-            Defaults to ``None``: ``collector.frames_per_batch`` (one per frame).
+            Defaults to ``None``: the frames of a batch (one step per frame).
         frame_skip (int, optional): frames per collected step (action repeat), for the
             frame count. Defaults to ``1``.
         batch_size (int, optional): minibatch size. Defaults to ``None`` (the buffer's).
@@ -166,7 +166,9 @@ class VLearnTrainer(Trainer):
     ) -> None:
         _check_components(loss_module, optimizer, replay_buffer, target_net_updater)
         if optim_steps_per_batch is None:
-            optim_steps_per_batch = collector.frames_per_batch
+            # Frames of one batch over all environments and workers (frames_per_batch of
+            # a collector over a batched env counts steps per environment).
+            optim_steps_per_batch = int(collector.requested_frames_per_batch)
         rb_hook = TransitionReplayBuffer(replay_buffer, batch_size=batch_size)
         stepper = VLearnOptimizationStepper(update_priority=rb_hook.update_priority)
         super().__init__(
@@ -214,21 +216,41 @@ class VLearnTrainer(Trainer):
 
         weights = partial(TensorDict.from_module, loss_module.actor_network)
         self.register_op("setup", partial(_push_weights, collector, weights))
-        self.register_op("post_steps", UpdateWeights(collector, 1, policy_weights_getter=weights))
+        self.register_op(
+            "post_steps", UpdateWeights(collector, 1, policy_weights_getter=weights)
+        )
         self._register_logging(
-            done_key, reward_key, episode_reward_key, action_key, log_rewards, log_actions
+            done_key,
+            reward_key,
+            episode_reward_key,
+            action_key,
+            log_rewards,
+            log_actions,
         )
 
     def _register_logging(
-        self, done_key, reward_key, episode_reward_key, action_key, log_rewards, log_actions
+        self,
+        done_key,
+        reward_key,
+        episode_reward_key,
+        action_key,
+        log_rewards,
+        log_actions,
     ) -> None:
         scalars = [LogScalar(("next", done_key), "done_percentage", include_std=False)]
         if log_rewards:
             scalars += [
-                LogScalar(("next", reward_key), "r_training", log_pbar=True, include_std=True),
-                LogScalar(("next", reward_key), "r_max", include_std=False, reduction="max"),
                 LogScalar(
-                    ("next", episode_reward_key), "r_total", include_std=False, reduction="max"
+                    ("next", reward_key), "r_training", log_pbar=True, include_std=True
+                ),
+                LogScalar(
+                    ("next", reward_key), "r_max", include_std=False, reduction="max"
+                ),
+                LogScalar(
+                    ("next", episode_reward_key),
+                    "r_total",
+                    include_std=False,
+                    reduction="max",
                 ),
             ]
         if log_actions:
@@ -241,12 +263,16 @@ def _push_weights(collector: BaseCollector, weights) -> None:
     collector.update_policy_weights_(weights())
 
 
-def _collector_uniform_log_prob(collector: BaseCollector, action_key: NestedKey) -> float:
+def _collector_uniform_log_prob(
+    collector: BaseCollector, action_key: NestedKey
+) -> float:
     spec = collector.getattr_env("full_action_spec_unbatched")
     return uniform_log_prob(spec[action_key])
 
 
-def _check_components(loss_module, optimizer, replay_buffer, target_net_updater) -> None:
+def _check_components(
+    loss_module, optimizer, replay_buffer, target_net_updater
+) -> None:
     if not isinstance(loss_module, VLearnLoss):
         raise TypeError(
             f"VLearnTrainer trains a VLearnLoss; got {type(loss_module).__name__}. For "
