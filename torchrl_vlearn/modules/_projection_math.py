@@ -271,14 +271,19 @@ def _solve_kl_multiplier(eigs: Tensor, bound: Tensor, iters: int) -> Tensor:
     1e-5..1e5 (15 steps reach float64 precision). A fixed count keeps shapes and control
     flow static: no host sync, compilable, CUDA-graph safe.
     """
+    # With S = sum(x - log1p(x)) = 2 KL and Q = sum(x^2), the Newton step on phi is
+    #     eta += (t - phi) / phi' = 2 (eta + 1) S (t sqrt(S / 2) - 1) / Q,   t = bound^-1/2,
+    # written out to keep the op count per iteration small (this loop dominates the cost).
     eta = torch.zeros(eigs.shape[:-1], dtype=eigs.dtype, device=eigs.device)
-    target = bound.rsqrt()
+    eigs_m1 = eigs - 1.0
+    half_target = (0.5 / bound).sqrt()
+    tiny = torch.finfo(eigs.dtype).tiny
     for _ in range(iters):
-        kl, dkl = _kl_cov_of_eta(eigs, eta)
-        phi = kl.clamp_min(torch.finfo(eigs.dtype).tiny).rsqrt()
-        dphi = -0.5 * phi.pow(3) * dkl
-        dphi = torch.where(dphi > 0, dphi, torch.ones_like(dphi))  # inactive rows: no step
-        eta = (eta + (target - phi) / dphi).clamp_min(0.0)
+        excess = eigs_m1 / torch.addcmul(torch.ones_like(eigs), eta.unsqueeze(-1), eigs)
+        two_kl = (excess - torch.log1p(excess)).sum(-1)
+        sq = excess.square().sum(-1).clamp_min(tiny)  # 0 only in inactive rows (m = 1)
+        step = 2.0 * (eta + 1.0) * two_kl * (half_target * two_kl.sqrt() - 1.0) / sq
+        eta = (eta + step).clamp_min(0.0)
     return eta
 
 

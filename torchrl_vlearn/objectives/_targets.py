@@ -133,7 +133,7 @@ CriticTarget = Callable[[Tensor, Tensor, Tensor], "tuple[Tensor, Tensor]"]
 
 
 def _wis_target(
-    y: Tensor, target_value: Tensor, weight: Tensor
+    y: Tensor, target_value: Tensor | None, weight: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Vlearn: the weight multiplies the whole squared error, ``ρ̄ (V - y)²``."""
     return y, weight
@@ -147,11 +147,14 @@ def _vtrace_target(
 
 
 def _plain_target(
-    y: Tensor, target_value: Tensor, weight: Tensor
+    y: Tensor, target_value: Tensor | None, weight: Tensor
 ) -> tuple[Tensor, Tensor]:
     """No importance sampling (ρ ≡ 1): the plain TD(0) regression on ``y``."""
     return y, torch.ones_like(weight)
 
+
+# Variants that read the target critics at s (the others skip that forward pass).
+_NEEDS_TARGET_VALUE = frozenset({"vtrace"})
 
 _TARGETS: dict[str, CriticTarget] = {
     "wis": _wis_target,

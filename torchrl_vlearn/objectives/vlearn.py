@@ -19,6 +19,7 @@ from torchrl.objectives.utils import (
 
 from torchrl_vlearn.objectives._checks import _as_tuple, _check_options, _gaussian_of
 from torchrl_vlearn.objectives._targets import (
+    _NEEDS_TARGET_VALUE,
     _TARGETS,
     clip_fraction,
     effective_sample_size,
@@ -285,6 +286,7 @@ class VLearnLoss(LossModule):
         self.num_value_nets = num_value_nets
         self._critic_target = _TARGETS[critic_loss]
         self.critic_loss_type = critic_loss
+        self._needs_target_value = critic_loss in _NEEDS_TARGET_VALUE
         self.ratio_clip = float(ratio_clip)
         self.register_coeff_buffer("trust_region_coef", float(trust_region_coef))
         self.register_coeff_buffer("entropy_coef", float(entropy_coef))
@@ -437,27 +439,35 @@ class VLearnLoss(LossModule):
     def value_predictions(self, tensordict: TensorDictBase) -> dict[str, Tensor]:
         """Ensemble values at ``s`` and ``s'``, online and target, as ``[N, *batch]``.
 
-        One vmapped call per parameter set on the concatenation of ``s`` and ``s'``.
+        Only the online values at ``s`` are computed with gradient, in a call of their
+        own: a single call on the concatenation of ``s`` and ``s'`` would backpropagate
+        through twice the rows. The target values at ``s`` are computed only for the
+        V-trace critic, the one variant that uses them.
 
         Returns:
             ``value`` (online at ``s``, with gradient), ``next_value`` (online at
-            ``s'``), ``target_value`` and ``target_next_value`` (target networks); all
-            but ``value`` are detached.
+            ``s'``), ``target_next_value`` and, for ``critic_loss="vtrace"``,
+            ``target_value`` (target networks at ``s``); all but ``value`` are detached.
         """
         in_keys = self.value_network.in_keys
-        states = torch.cat(
-            [tensordict.select(*in_keys), tensordict.get("next").select(*in_keys)], 0
-        )
-        size = tensordict.shape[0]
-        online = self._ensemble(states, self.value_network_params)
+        states = tensordict.select(*in_keys)
+        next_states = tensordict.get("next").select(*in_keys)
+        values = {"value": self._ensemble(states, self.value_network_params)}
         with torch.no_grad():
-            target = self._ensemble(states, self.target_value_network_params)
-        return {
-            "value": online[:, :size],
-            "next_value": online[:, size:].detach(),
-            "target_value": target[:, :size],
-            "target_next_value": target[:, size:],
-        }
+            # Online and target critics at s' in one call: stacking the 2N parameter sets
+            # costs less than a second vmapped call.
+            both = torch.cat(
+                [self.value_network_params.data, self.target_value_network_params.data], 0
+            )
+            next_values = self._ensemble(next_states, both)
+            n = self.num_value_nets
+            values["next_value"] = next_values[:n]
+            values["target_next_value"] = next_values[n:]
+            if self._needs_target_value:
+                values["target_value"] = self._ensemble(
+                    states, self.target_value_network_params
+                )
+        return values
 
     def _ensemble(self, states: TensorDictBase, params: TensorDictParams) -> Tensor:
         value = self._vmap_value(states, params).get(self.tensor_keys.value)
@@ -488,9 +498,10 @@ class VLearnLoss(LossModule):
         with torch.no_grad():
             weight = self._weights(tensordict, policy)
             y = self._bootstrap(tensordict, values["target_next_value"].min(0).values)
-            target, scale = self._critic_target(
-                y, values["target_value"].min(0).values, weight
-            )
+            target_value = values.get("target_value")
+            if target_value is not None:
+                target_value = target_value.min(0).values
+            target, scale = self._critic_target(y, target_value, weight)
         value = values["value"]
         error = distance_loss(value, target.expand_as(value), self.loss_function)
         loss = (scale * error).sum(0)
