@@ -16,14 +16,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl_vlearn.objectives import VLearnLoss
 from torchrl_vlearn.objectives._targets import effective_sample_size, importance_weights
 
-try:
-    from torchrl_vlearn.modules import TRPLProjection
-except ImportError:  # the projection module lands separately
-    TRPLProjection = None
-
-requires_projection = pytest.mark.skipif(
-    TRPLProjection is None, reason="torchrl_vlearn.modules.TRPLProjection not available"
-)
+from torchrl_vlearn.modules import TRPLProjection
 GAMMA = 0.9
 LOSSES = ("loss_critic", "loss_actor", "loss_trust_region")
 pytestmark = pytest.mark.filterwarnings(
@@ -105,7 +98,7 @@ def hand_batch(actor) -> TensorDict:
 class TestVLearnLoss:
     @pytest.mark.parametrize("family", ["normal", "tanh", "full"])
     @pytest.mark.parametrize(
-        "with_projection", [False, pytest.param(True, marks=requires_projection)]
+        "with_projection", [False, True]
     )
     def test_vlearn_loss_on_policy_consistency(self, family, with_projection):
         torch.manual_seed(0)
@@ -167,7 +160,7 @@ class TestVLearnLoss:
         assert out["clip_fraction"].item() == 0.25
 
     @pytest.mark.parametrize(
-        "with_projection", [False, pytest.param(True, marks=requires_projection)]
+        "with_projection", [False, True]
     )
     def test_vlearn_loss_actor_matches_hand_computation(
         self, tiny_actor, tiny_critic, with_projection
@@ -221,7 +214,7 @@ class TestVLearnLoss:
             torch.testing.assert_close(grad, expected_grad)
 
     @pytest.mark.parametrize(
-        "with_projection", [False, pytest.param(True, marks=requires_projection)]
+        "with_projection", [False, True]
     )
     def test_vlearn_loss_gradient_routing(
         self, tiny_actor, tiny_critic, with_projection
@@ -244,7 +237,6 @@ class TestVLearnLoss:
         for key in out.keys():
             assert key.startswith("loss_") or not out[key].requires_grad, key
 
-    @requires_projection
     @pytest.mark.parametrize("family", ["normal", "tanh", "full"])
     def test_vlearn_loss_finite_gradients_at_old_policy(self, family):
         torch.manual_seed(0)
@@ -422,7 +414,7 @@ class TestVLearnLoss:
         losses, steps = [], []
         for _ in range(2):
             torch.manual_seed(0)
-            projection = make_projection() if TRPLProjection is not None else None
+            projection = make_projection()
             loss = make_loss(make_actor(), make_critic(), projection=projection)
             optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
             updater = SoftUpdate(loss, tau=0.1)
@@ -448,6 +440,44 @@ class TestVLearnLoss:
                 torch.testing.assert_close(out[key], eager[key], rtol=1e-5, atol=1e-6)
         target = losses[1].target_actor_network_params
         torch.testing.assert_close(target, losses[0].target_actor_network_params)
+
+
+class TestVLearnLossDiagnostics:
+    @pytest.mark.parametrize("family", ["normal", "full"])
+    def test_vlearn_loss_kl_diagnostics_match_torch_distributions(self, family):
+        torch.manual_seed(0)
+        actor = make_actor(family)
+        loss = make_loss(actor, make_critic(), projection=make_projection(family))
+        perturb_(loss.target_actor_network_params, 0.5, seed=3)  # pi_old != pi
+        batch = make_batch(actor)
+        out = loss(batch)
+        policy = loss.policy_params(batch)
+        keys = loss.tensor_keys
+
+        def dist(loc, scale):
+            if family == "full":
+                return torch.distributions.MultivariateNormal(loc, scale_tril=scale)
+            return torch.distributions.Independent(torch.distributions.Normal(loc, scale), 1)
+
+        projected = dist(policy[keys.proj_loc], policy[keys.proj_scale])
+        old = dist(policy[keys.old_loc], policy[keys.old_scale])
+        current = dist(policy[keys.loc], policy[keys.scale])
+        kl = torch.distributions.kl_divergence
+        torch.testing.assert_close(out["kl_projected_old"], kl(projected, old).mean())
+        torch.testing.assert_close(out["kl_current_projected"], kl(current, projected).mean())
+        torch.testing.assert_close(out["entropy"], projected.entropy().mean())
+        # The KL projection bounds KL(projected || old) by mean_bound + cov_bound per state.
+        assert bool((kl(projected, old) <= 0.05 + 0.005 + 1e-5).all())
+
+    def test_vlearn_loss_reports_bound_activity(self, tiny_actor, tiny_critic, batch):
+        loss = make_loss(tiny_actor, tiny_critic, projection=make_projection())
+        out = loss(batch)  # pi = pi_old: no bound binds
+        assert out["mean_bound_active"].item() == 0.0
+        assert out["cov_bound_active"].item() == 0.0
+        perturb_(loss.target_actor_network_params, 1.0, seed=4)
+        out = loss(batch)
+        assert out["mean_bound_active"].item() > 0.5
+        assert out["cov_bound_active"].item() > 0.5
 
 
 class TestVLearnLossInputs:
@@ -535,7 +565,6 @@ class TestVLearnLossInputs:
         with pytest.raises(ValueError, match=match):
             VLearnLoss(tiny_actor, tiny_critic, **kwargs)
 
-    @requires_projection
     def test_vlearn_loss_rejects_projection_of_other_cov_type(self, tiny_critic):
         with pytest.raises(ValueError, match="cov_type='diag'.*cov_type='full'"):
             VLearnLoss(

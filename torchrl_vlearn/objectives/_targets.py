@@ -15,19 +15,10 @@ from typing import Callable
 
 import torch
 from torch import Tensor
-from torch.distributions import (
-    Distribution,
-    Independent,
-    kl_divergence,
-    MultivariateNormal,
-    Normal,
-)
 
 __all__ = [
     "clip_fraction",
     "effective_sample_size",
-    "gaussian_entropy",
-    "gaussian_kl",
     "importance_weights",
     "one_step_target",
 ]
@@ -89,41 +80,6 @@ def one_step_target(
     thing; this function is the plain-tensor reference.
     """
     return reward + gamma * (~terminated.bool()).to(next_value.dtype) * next_value
-
-
-def _gaussian(loc: Tensor, scale: Tensor, full: bool) -> Distribution:
-    # validate_args=False: the constraint checks are a host sync and a graph break under
-    # torch.compile, and the parameters come from the actor, not from the user.
-    if full:
-        return MultivariateNormal(loc, scale_tril=scale, validate_args=False)
-    return Independent(Normal(loc, scale, validate_args=False), 1, validate_args=False)
-
-
-def gaussian_kl(
-    loc: Tensor, scale: Tensor, ref_loc: Tensor, ref_scale: Tensor, *, full: bool
-) -> Tensor:
-    r"""Per-state KL divergence between two Gaussians.
-
-    .. math::
-        \mathrm{KL}(\mathcal N(\mu, \Sigma) \,\|\, \mathcal N(\mu_r, \Sigma_r))
-
-    Args:
-        loc, scale: the first Gaussian; ``scale`` is the std vector, or the Cholesky
-            factor if ``full``.
-        ref_loc, ref_scale: the reference Gaussian, same parametrisation.
-        full (bool): whether ``scale`` is a Cholesky factor.
-
-    Returns:
-        The divergence, of the batch shape (``loc.shape[:-1]``).
-    """
-    return kl_divergence(
-        _gaussian(loc, scale, full), _gaussian(ref_loc, ref_scale, full)
-    )
-
-
-def gaussian_entropy(loc: Tensor, scale: Tensor, *, full: bool) -> Tensor:
-    """Per-state entropy of a Gaussian, of the batch shape (``loc.shape[:-1]``)."""
-    return _gaussian(loc, scale, full).entropy()
 
 
 # A critic target maps (y, min_i V̄_i(s), ρ̄) to the regression target of every ensemble

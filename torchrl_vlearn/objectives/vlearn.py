@@ -23,10 +23,9 @@ from torchrl_vlearn.objectives._targets import (
     _TARGETS,
     clip_fraction,
     effective_sample_size,
-    gaussian_entropy,
-    gaussian_kl,
     importance_weights,
 )
+from torchrl_vlearn.modules import gaussian_entropy, gaussian_kl, trust_region_distance
 
 __all__ = ["VLearnLoss"]
 
@@ -38,6 +37,8 @@ _DIAGNOSTICS = (
     "kl_projected_old",
     "kl_current_projected",
     "entropy",
+    "mean_bound_active",
+    "cov_bound_active",
     "value_mean",
     "value_target_mean",
     "advantage_mean",
@@ -298,7 +299,7 @@ class VLearnLoss(LossModule):
         self.use_prioritized_weights = use_prioritized_weights
         self.check_inputs = check_inputs
         self._dist_class, self._dist_kwargs = dist_class, dist_kwargs
-        self._scale_kwarg, self._full_cov = scale_kwarg, full
+        self._scale_kwarg, self._cov_type = scale_kwarg, "full" if full else "diag"
         self._make_vmap()
         suffix = "_tril" if full else ""
         self.set_keys(
@@ -581,9 +582,7 @@ class VLearnLoss(LossModule):
         r"""The entropy bonus :math:`-c\,H(\tilde\pi)` per sample, reduced."""
         policy = self.policy_params(tensordict) if policy is None else policy
         keys = self.tensor_keys
-        entropy = gaussian_entropy(
-            policy.get(keys.proj_loc), policy.get(keys.proj_scale), full=self._full_cov
-        )
+        entropy = gaussian_entropy(policy.get(keys.proj_scale), self._cov_type)
         loss = -self.entropy_coef * entropy
         loss = self._reduce_loss(loss, tensordict, weights=self._priority(tensordict))
         return loss, {"entropy": entropy.detach()}
@@ -610,25 +609,35 @@ class VLearnLoss(LossModule):
     def _diagnostics(
         self, tensordict, policy, values, critic_meta, actor_meta
     ) -> dict[str, Tensor]:
-        keys, full = self.tensor_keys, self._full_cov
+        keys, cov_type = self.tensor_keys, self._cov_type
         loc, scale = policy.get(keys.loc), policy.get(keys.scale)
         proj_loc, proj_scale = policy.get(keys.proj_loc), policy.get(keys.proj_scale)
         old = policy.get(keys.old_loc), policy.get(keys.old_scale)
         log_prob = policy.get(keys.proj_log_prob)
         weight, advantage = critic_meta["importance_weight"], actor_meta["advantage"]
         behaviour = tensordict.get(keys.behaviour_log_prob)
-        return {
+        out = {
             "importance_weight_mean": weight.mean(),
             "importance_weight_max": weight.max(),
             "clip_fraction": clip_fraction(log_prob, behaviour, self.ratio_clip),
             "ess": effective_sample_size(weight),
-            "kl_projected_old": gaussian_kl(
-                proj_loc, proj_scale, *old, full=full
+            "kl_projected_old": sum(gaussian_kl(proj_loc, proj_scale, *old, cov_type)).mean(),
+            "kl_current_projected": sum(
+                gaussian_kl(loc, scale, proj_loc, proj_scale, cov_type)
             ).mean(),
-            "kl_current_projected": gaussian_kl(
-                loc, scale, proj_loc, proj_scale, full=full
-            ).mean(),
-            "entropy": gaussian_entropy(proj_loc, proj_scale, full=full).mean(),
+            "entropy": gaussian_entropy(proj_scale, cov_type).mean(),
+        }
+        # How often each bound binds: the share of states the projection moved.
+        projection = self.projection
+        if projection is None:
+            out["mean_bound_active"] = out["cov_bound_active"] = torch.zeros_like(weight[0])
+        else:
+            mean_d, cov_d = trust_region_distance(
+                projection.kind, loc, scale, *old, cov_type
+            )
+            out["mean_bound_active"] = (mean_d > projection.mean_bound).float().mean()
+            out["cov_bound_active"] = (cov_d > projection.cov_bound).float().mean()
+        return out | {
             "value_mean": values["value"].mean(),
             "value_target_mean": critic_meta["value_target"].mean(),
             "advantage_mean": advantage.mean(),

@@ -106,7 +106,8 @@ class VLearnTrainer(Trainer):
         random_action_log_prob (float, optional): the behaviour log-density of random
             warm-up actions. Defaults to ``None``: uniform on the collector's action box.
         log_rewards, log_actions (bool, optional): register ``SACTrainer``'s reward and
-            action-norm logging. Default to ``True``.
+            action-norm logging. Default to ``True``. Reward logging reads the episode
+            return at ``episode_reward_key``: give the env a ``RewardSum`` writing it.
         progress_bar, seed, save_trainer_interval, save_trainer_file, checkpoint,
         checkpoint_rotation, checkpoint_metadata, log_timings, auto_log_optim_steps:
             as in :class:`~torchrl.trainers.Trainer`.
@@ -120,15 +121,43 @@ class VLearnTrainer(Trainer):
             action spec cannot give.
 
     Examples:
-        >>> trainer = VLearnTrainer(  # doctest: +SKIP
-        ...     collector=Collector(env, actor, frames_per_batch=1000,
-        ...                         total_frames=1_000_000, init_random_frames=10_000),
-        ...     total_frames=1_000_000, loss_module=loss,
+        >>> import torch
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.collectors import Collector
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl.envs import (
+        ...     CatTensors, DMControlEnv, DoubleToFloat, RewardSum, TransformedEnv)
+        >>> from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl_vlearn.modules import TRPLProjection
+        >>> from torchrl_vlearn.objectives import VLearnLoss
+        >>> env = TransformedEnv(DMControlEnv("cartpole", "balance"), DoubleToFloat())
+        >>> env = env.append_transform(CatTensors(["position", "velocity"], "observation"))
+        >>> env = env.append_transform(RewardSum(in_keys=["reward"], out_keys=["reward_sum"]))  # logged returns
+        >>> obs_dim = env.observation_spec["observation"].shape[-1]
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(
+        ...         torch.nn.Sequential(MLP(in_features=obs_dim, out_features=2, num_cells=[16]),
+        ...                             NormalParamExtractor()),
+        ...         in_keys=["observation"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=TanhNormal,
+        ...     spec=env.action_spec, return_log_prob=True)
+        >>> critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[16]),
+        ...                        in_keys=["observation"])
+        >>> loss = VLearnLoss(actor, critic, projection=TRPLProjection("kl", 0.05, 0.005))
+        >>> loss.make_value_estimator(gamma=0.99)  # doctest: +ELLIPSIS
+        VLearnLoss(...)
+        >>> trainer = VLearnTrainer(
+        ...     collector=Collector(env, actor, frames_per_batch=50, total_frames=150,
+        ...                         init_random_frames=50),
+        ...     total_frames=150, loss_module=loss,
         ...     optimizer=torch.optim.Adam(loss.parameters(), lr=3e-4),
-        ...     replay_buffer=TensorDictReplayBuffer(
-        ...         storage=LazyTensorStorage(1_000_000), batch_size=256),
-        ...     target_net_updater=SoftUpdate(loss, tau=5e-3))
-        >>> trainer.train()  # doctest: +SKIP
+        ...     replay_buffer=TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=32),
+        ...     target_net_updater=SoftUpdate(loss, tau=5e-3), progress_bar=False)
+        >>> before = loss.value_network_params.clone()
+        >>> trainer.train()
+        >>> bool((loss.value_network_params != before).any())
+        True
     """
 
     def __init__(

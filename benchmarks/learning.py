@@ -1,0 +1,93 @@
+"""Learning benchmark: Vlearn, SAC and V-trace on the public task set, resumable.
+
+Runs the recipes one after another (or ``--jobs`` at a time) for a fixed frame budget and
+several seeds, each into ``<results>/<algo>_<task>_s<seed>/``. A finished run (its
+``DONE`` marker exists) is skipped; an interrupted one resumes from its checkpoint. Then
+the plot command aggregates the results directory (IQM curves with 95% bootstrap bands and
+a markdown table)::
+
+    nohup python benchmarks/learning.py --results results/learning > learning.log 2>&1 &
+    python -m torchrl_vlearn.plot results/learning/* --out docs/figures/learning
+
+Defaults are the issue's set: cheetah-run, humanoid-stand, dog-stand at action repeat 2,
+200k frames, 3 seeds of Vlearn and SAC, V-trace on dog-stand. Any further arguments after
+``--`` are hydra overrides passed to every run (e.g. ``-- projection.mean_bound=0.1``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+# algorithm label -> (recipe module, extra overrides)
+ALGORITHMS = {
+    "vlearn": ("recipes.vlearn.train", []),
+    "vtrace": ("recipes.vlearn.train", ["loss.critic_loss=vtrace", "algorithm=vtrace"]),
+    "sac": ("recipes.sac.train", []),
+}
+DEFAULT_TASKS = ["cheetah-run", "humanoid-stand", "dog-stand"]
+
+
+def run_command(algo: str, task: str, seed: int, run_dir: Path, args, overrides: list[str]) -> list[str]:
+    module, extra = ALGORITHMS[algo]
+    cmd = [
+        sys.executable, "-m", module,
+        f"env.name={task}", f"env.action_repeat={args.action_repeat}", f"seed={seed}",
+        f"collector.total_frames={args.frames}", f"logger.run_dir={run_dir}",
+        f"checkpoint.every_frames={args.checkpoint_every}",
+        *extra, *overrides,
+    ]
+    checkpoint = run_dir / "checkpoints" / "last.pt"
+    if checkpoint.exists():
+        cmd.append(f"resume={checkpoint}")
+    return cmd
+
+
+def run_one(job, args, overrides) -> str:
+    algo, task, seed = job
+    run_dir = args.results / f"{algo}_{task}_s{seed}"
+    if (run_dir / "DONE").exists():
+        return f"skip {run_dir.name} (done)"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = run_command(algo, task, seed, run_dir, args, overrides)
+    start = time.time()
+    with open(run_dir / "stdout.log", "a") as log:
+        log.write(f"$ {' '.join(cmd)}\n")
+        log.flush()
+        code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
+    if code == 0:
+        (run_dir / "DONE").write_text(f"{time.time() - start:.0f} s\n")
+        return f"done {run_dir.name} in {time.time() - start:.0f} s"
+    return f"FAILED {run_dir.name} (exit {code}; see {run_dir / 'stdout.log'})"
+
+
+def main():
+    argv = sys.argv[1:]
+    overrides = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", type=Path, default=Path("results/learning"))
+    parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
+    parser.add_argument("--algos", nargs="+", default=["vlearn", "sac"], choices=list(ALGORITHMS))
+    parser.add_argument("--vtrace-tasks", nargs="*", default=["dog-stand"], help="tasks that also get V-trace")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--frames", type=int, default=200_000)
+    parser.add_argument("--action-repeat", type=int, default=2)
+    parser.add_argument("--checkpoint-every", type=int, default=20_000)
+    parser.add_argument("--jobs", type=int, default=1, help="runs at a time (each uses num_threads)")
+    args = parser.parse_args(argv)
+    jobs = list(itertools.product(args.algos, args.tasks, args.seeds))
+    jobs += [("vtrace", task, seed) for task in args.vtrace_tasks for seed in args.seeds if "vtrace" not in args.algos]
+    print(f"{len(jobs)} runs into {args.results}", flush=True)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        for message in pool.map(lambda job: run_one(job, args, overrides), jobs):
+            print(message, flush=True)
+
+
+if __name__ == "__main__":
+    main()

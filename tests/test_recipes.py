@@ -1,0 +1,295 @@
+"""Tests of the training recipes and their shared harness (``recipes/``).
+
+Runs are tiny (dm_control cartpole, 32-unit nets, a few hundred frames) but always reach
+gradient updates: warm-up frames < total frames, as TorchRL's sota checks set them. Most
+runs go in-process through hydra's compose API; one goes through the real CLI.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_dir
+from recipes import common
+from recipes.common import CheckpointError
+from recipes.sac import train as sac_train
+from recipes.vlearn import train as vlearn_train
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = {"vlearn": vlearn_train, "sac": sac_train}
+
+# 4 frames per policy step keeps DMC episodes at 250 steps; 200-frame batches; 400 warm-up
+# frames (100 uniform transitions), so updates start with the second batch.
+TINY = [
+    "env.name=cartpole-swingup",
+    "env.action_repeat=4",
+    "collector.total_frames=800",
+    "collector.frames_per_batch=200",
+    "collector.init_random_frames=400",
+    "optim.batch_size=32",
+    "network.hidden_sizes=[32,32]",
+    "eval.every_frames=400",
+    "eval.episodes=1",
+    "checkpoint.every_frames=400",
+]
+
+
+def make_cfg(recipe: str, tmp_path: Path, *overrides: str):
+    with initialize_config_dir(str(ROOT / "recipes" / recipe), version_base="1.3"):
+        return compose(
+            "config",
+            overrides=[*TINY, f"logger.run_dir={tmp_path / recipe}", *overrides],
+        )
+
+
+def read_scalar(run_dir: Path, name: str) -> list[tuple[int, float]]:
+    with open(run_dir / "scalars" / f"{name}.csv") as f:
+        return [(int(step), float(value)) for step, value in csv.reader(f)]
+
+
+def read_eval(run_dir: Path) -> list[dict]:
+    with open(run_dir / "eval.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def run_capturing(recipe: str, cfg):
+    """Train; return the summary, the agent, its loss's and its actor's initial params."""
+    seen = {}
+
+    def make_agent(cfg, obs_dim, action_spec):
+        agent = RECIPES[recipe].make_agent(cfg, obs_dim, action_spec)
+        seen["agent"] = agent
+        seen["init"] = {
+            name: p.detach().clone() for name, p in agent.loss_module.named_parameters()
+        }
+        seen["actor"] = [p.detach().clone() for p in agent.actor.parameters()]
+        return agent
+
+    summary = common.train(cfg, make_agent)
+    return summary, seen["agent"], seen["init"], seen["actor"]
+
+
+class TestSmoke:
+    @pytest.mark.parametrize(
+        "recipe, overrides",
+        [
+            ("vlearn", []),
+            ("vlearn", ["loss.critic_loss=vtrace"]),
+            ("sac", []),
+        ],
+        ids=["vlearn", "vtrace", "sac"],
+    )
+    @pytest.mark.parametrize("prioritized", [False, True], ids=["uniform", "per"])
+    def test_recipe_smoke_run_learns_and_logs(
+        self, tmp_path, recipe, overrides, prioritized
+    ):
+        cfg = make_cfg(
+            recipe, tmp_path, f"replay_buffer.prioritized={prioritized}", *overrides
+        )
+        summary, agent, init, init_actor = run_capturing(recipe, cfg)
+        run_dir = Path(summary["run_dir"])
+
+        # Updates start once the 100 warm-up transitions are in: 3 batches of 50.
+        assert summary["frames"] == 800 and summary["updates"] == 150
+        rows = read_eval(run_dir)
+        assert [int(r["frames"]) for r in rows] == [400, 800]
+        assert all(math.isfinite(float(r["return_mean"])) for r in rows)
+        loss_keys = [k for g in agent.groups for k in g.loss_keys]
+        for key in loss_keys:
+            values = read_scalar(run_dir, f"train/{key}")
+            assert len(values) == 3 and all(math.isfinite(v) for _, v in values), key
+        for name in ("eval/return", "eval/random_policy_return", "time/update"):
+            assert (run_dir / "scalars" / f"{name}.csv").exists(), name
+
+        # Every optimised parameter moved, and the collector's actor is the trained one.
+        for group in agent.groups:
+            moved = [
+                not torch.equal(p.detach(), init[n])
+                for n, p in agent.loss_module.named_parameters()
+                if any(p is q for q in group.params)
+            ]
+            assert moved and all(moved), group.name
+        for p, p0 in zip(agent.actor.parameters(), init_actor):
+            assert not torch.equal(p.detach(), p0)
+
+
+class TestWarmup:
+    def test_warmup_transitions_carry_uniform_log_density(self, tmp_path):
+        cfg = make_cfg("vlearn", tmp_path, "checkpoint.replay_buffer=true")
+        common.train(cfg, vlearn_train.make_agent)
+        state = torch.load(
+            tmp_path / "vlearn" / "checkpoints" / "last.pt", weights_only=False
+        )
+        rb = common.make_replay_buffer(cfg.replay_buffer, batch_size=8, device="cpu")
+        rb.load_state_dict(state["replay_buffer"])
+        data = rb[:200]  # 800 frames / 4 = 200 transitions, the first 100 uniform
+        log_prob = data["action_log_prob"]
+        expected = -math.log(2.0)  # cartpole: one action dim in [-1, 1]
+        torch.testing.assert_close(
+            log_prob[:100], torch.full_like(log_prob[:100], expected)
+        )
+        # Policy transitions keep the actor's own log-prob: finite and not uniform.
+        assert torch.isfinite(log_prob[100:]).all()
+        assert not torch.isclose(log_prob[100:], torch.tensor(expected)).all()
+        assert (data["scale"][100:] > 0).all() and (data["scale"][:100] == 0).all()
+
+    def test_uniform_log_density_is_minus_log_box_volume(self):
+        env = common.make_environment(make_cfg("sac", Path("/tmp")).env)
+        spec = env.action_spec_unbatched
+        assert common.uniform_log_density(spec) == pytest.approx(-math.log(2.0))
+
+
+class TestCheckpoint:
+    def test_resume_after_kill_continues_counters(self, tmp_path):
+        """The real CLI, killed after its first checkpoint, then resumed in-process."""
+        run_dir = tmp_path / "vlearn"
+        overrides = [
+            *TINY,
+            "collector.total_frames=4000",
+            "checkpoint.replay_buffer=true",
+            f"logger.run_dir={run_dir}",
+            "logger.pbar_interval=60",
+        ]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "recipes.vlearn.train", *overrides],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        ckpt = run_dir / "checkpoints" / "last.pt"
+        deadline = time.monotonic() + 120
+        while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        _, err = proc.communicate()
+        assert ckpt.exists(), err.decode()[-2000:]
+        saved = torch.load(ckpt, weights_only=False)["counters"]["frames"]
+        assert 0 < saved < 4000
+
+        cfg = make_cfg(
+            "vlearn", tmp_path, "collector.total_frames=4000", f"resume={ckpt}"
+        )
+        summary = vlearn_train.main(cfg)
+        assert summary["frames"] == 4000 and summary["run_dir"] == str(run_dir)
+        assert summary["updates"] == (4000 - 200) // 4
+        frames = [step for step, _ in read_scalar(run_dir, "train/frames")]
+        resumed = list(range(saved + 200, 4001, 200))
+        assert frames[-len(resumed) :] == resumed
+
+    def test_corrupt_checkpoint_gives_clear_error(self, tmp_path):
+        cfg = make_cfg("sac", tmp_path, "collector.total_frames=400")
+        sac_train.main(cfg)
+        ckpt = tmp_path / "sac" / "checkpoints" / "last.pt"
+        data = ckpt.read_bytes()
+        broken = tmp_path / "broken.pt"
+        broken.write_bytes(data[: len(data) // 2])
+        with pytest.raises(CheckpointError, match="corrupt or not a checkpoint"):
+            sac_train.main(make_cfg("sac", tmp_path, f"resume={broken}"))
+        with pytest.raises(CheckpointError, match="written by the 'sac' recipe"):
+            vlearn_train.main(make_cfg("vlearn", tmp_path, f"resume={ckpt}"))
+        with pytest.raises(CheckpointError, match="does not fit this config"):
+            sac_train.main(
+                make_cfg("sac", tmp_path, f"resume={ckpt}", "network.hidden_sizes=[16]")
+            )
+        with pytest.raises(CheckpointError, match="no such checkpoint"):
+            sac_train.main(make_cfg("sac", tmp_path, f"resume={tmp_path / 'nope.pt'}"))
+
+
+class TestLogging:
+    def test_wandb_offline_run_writes_history(self, tmp_path, monkeypatch):
+        pytest.importorskip("wandb")
+        monkeypatch.setenv("WANDB_MODE", "offline")
+        monkeypatch.setenv("WANDB_SILENT", "true")
+        cfg = make_cfg(
+            "vlearn", tmp_path, "logger.backend=wandb", "logger.wandb.tags=[test]"
+        )
+        vlearn_train.main(cfg)
+        runs = list((tmp_path / "vlearn" / "wandb").glob("offline-run-*"))
+        assert len(runs) == 1
+        history = next(runs[0].glob("*.wandb")).read_bytes()
+        for key in (
+            "train/loss_critic",
+            "train/loss_actor",
+            "eval/return",
+            "time/update",
+        ):
+            assert key.encode() in history, key
+
+    def test_determinism_same_seed_same_losses(self, tmp_path):
+        # 1200 frames: 300 transitions; updates from the 2nd batch on: 250 updates.
+        extra = ["collector.total_frames=1200", "eval.every_frames=100000"]
+        a = vlearn_train.main(make_cfg("vlearn", tmp_path / "a", *extra))
+        b = vlearn_train.main(make_cfg("vlearn", tmp_path / "b", *extra))
+        assert a["updates"] == 250
+        for key in ("loss_critic", "loss_actor", "loss_trust_region"):
+            la = read_scalar(Path(a["run_dir"]), f"train/{key}")
+            lb = read_scalar(Path(b["run_dir"]), f"train/{key}")
+            assert la == lb and len(la) == 5, key
+
+
+class TestConfig:
+    def test_sweep_parameters_are_valid_overrides(self, tmp_path):
+        sweep = yaml.safe_load((ROOT / "recipes" / "vlearn" / "sweep.yaml").read_text())
+        assert "recipes.vlearn.train" in sweep["command"]
+        assert "${args_no_hyphens}" in sweep["command"]  # key=value: hydra's syntax
+        for key, spec in sweep["parameters"].items():
+            values = spec.get("values", [spec.get("value")])
+            if "min" in spec:
+                values = [spec["min"], spec["max"]]
+            for value in values:
+                cfg = make_cfg("vlearn", tmp_path, f"{key}={value}")
+                node = cfg
+                for part in key.split("."):
+                    node = node[part]
+                assert node == value or float(node) == pytest.approx(float(value)), key
+
+    def test_unknown_environment_lists_choices(self):
+        cfg = make_cfg("sac", Path("/tmp"), "env.name=cartpole-jump")
+        with pytest.raises(ValueError, match="cartpole-swingup"):
+            common.make_environment(cfg.env)
+        cfg = make_cfg("sac", Path("/tmp"), "env.library=atari")
+        with pytest.raises(ValueError, match="dm_control"):
+            common.make_environment(cfg.env)
+
+    def test_counts_must_align_with_batches(self, tmp_path):
+        cfg = make_cfg("sac", tmp_path, "collector.init_random_frames=300")
+        with pytest.raises(ValueError, match="multiple of collector.frames_per_batch"):
+            sac_train.main(cfg)
+
+
+class TestPlot:
+    def test_plot_writes_png_and_markdown_table(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        for algorithm, variant, offset in [
+            ("vlearn", "wis", 0.0),
+            ("vlearn", "vtrace", -50.0),
+        ]:
+            for seed in range(4):
+                run = tmp_path / f"{algorithm}-{variant}-{seed}"
+                run.mkdir()
+                cfg = {
+                    "algorithm": algorithm,
+                    "seed": seed,
+                    "env": {"name": "cartpole-swingup", "action_repeat": 4},
+                    "loss": {"critic_loss": variant},
+                }
+                (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+                rows = ["frames,return_mean"] + [
+                    f"{f},{f / 100 + offset + seed}" for f in (0, 1000, 2000)
+                ]
+                (run / "eval.csv").write_text("\n".join(rows) + "\n")
+        out = tmp_path / "fig" / "curves.png"
+        table = plot.main([str(tmp_path), "--out", str(out), "--reps", "100"])
+        assert out.stat().st_size > 0 and out.with_suffix(".md").exists()
+        assert "| cartpole-swingup | vlearn | 2000 | 4 | 21.5 [" in table
+        assert "| cartpole-swingup | vlearn-vtrace | 2000 | 4 |" in table

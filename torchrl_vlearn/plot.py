@@ -1,0 +1,210 @@
+r"""Learning curves and final-return tables from recipe run directories.
+
+Usage::
+
+    python -m torchrl_vlearn.plot runs/vlearn_* runs/sac_* --out results/curves.png
+
+Each run directory (written by ``recipes/*/train.py``) holds ``config.yaml`` and
+``eval.csv``; a directory without ``eval.csv`` is searched for run directories below it.
+Runs are grouped by task (``env.name``) and method (``algorithm``, plus the critic variant
+for Vlearn: ``vlearn-vtrace``, ``vlearn-none``). Per group and evaluation point the figure
+shows the interquartile mean (IQM) over seeds with a 95% stratified-bootstrap confidence
+band, as rliable does (Agarwal et al., 2021); the markdown table gives the final returns.
+
+.. math::
+    \mathrm{IQM}(x_{1..n}) = \frac{1}{n - 2\lfloor n/4 \rfloor}
+        \sum_{i=\lfloor n/4 \rfloor + 1}^{n - \lfloor n/4 \rfloor} x_{(i)}
+
+(the 25%-trimmed mean of the sorted scores :math:`x_{(i)}`; below 4 seeds it is the mean).
+
+Examples:
+    >>> import numpy as np
+    >>> float(iqm(np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 100.0])))
+    3.5
+    >>> low, high = bootstrap_ci([np.array([1.0, 2.0, 3.0, 4.0])], reps=200, seed=0)
+    >>> bool(1.0 <= low <= high <= 4.0)
+    True
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import shlex
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+__all__ = ["bootstrap_ci", "iqm", "load_runs", "main"]
+
+
+def iqm(scores: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Interquartile mean along ``axis``: the mean of the middle 50% of the scores."""
+    scores = np.sort(np.asarray(scores, dtype=float), axis=axis)
+    n = scores.shape[axis]
+    cut = n // 4
+    return np.take(scores, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def bootstrap_ci(
+    strata: list[np.ndarray],
+    *,
+    statistic=iqm,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile CI of ``statistic`` with runs resampled within each stratum (task).
+
+    Args:
+        strata: one array per task of shape ``[runs, *points]``; runs are resampled with
+            replacement inside their own task, and the statistic is taken over all
+            resampled runs together.
+
+    Keyword Args:
+        statistic: reduces axis 1 of ``[reps, runs, *points]``. Defaults to :func:`iqm`.
+        reps: bootstrap replications. Defaults to ``2000``.
+        confidence: CI level. Defaults to ``0.95``.
+        seed: RNG seed. Defaults to ``0``.
+
+    Returns:
+        ``(low, high)`` with the shape of ``points``.
+    """
+    rng = np.random.default_rng(seed)
+    resampled = []
+    for scores in strata:
+        scores = np.asarray(scores, dtype=float)
+        idx = rng.integers(0, len(scores), size=(reps, len(scores)))
+        resampled.append(scores[idx])
+    stats = statistic(np.concatenate(resampled, axis=1), axis=1)
+    alpha = (1 - confidence) / 2
+    return np.quantile(stats, alpha, axis=0), np.quantile(stats, 1 - alpha, axis=0)
+
+
+def _label(cfg: dict) -> str:
+    variant = cfg.get("loss", {}).get("critic_loss", "wis")
+    if cfg["algorithm"] == "vlearn" and variant != "wis":
+        return f"vlearn-{variant}"
+    return cfg["algorithm"]
+
+
+def load_runs(paths: list[str]) -> dict[tuple[str, str], list[dict]]:
+    """``{(task, method): [{"frames", "returns", "seed", "action_repeat"}, ...]}``."""
+    run_dirs = []
+    for path in map(Path, paths):
+        if (path / "eval.csv").exists():
+            run_dirs.append(path)
+        else:
+            run_dirs.extend(sorted(p.parent for p in path.rglob("eval.csv")))
+    if not run_dirs:
+        raise FileNotFoundError(
+            f"No eval.csv under {paths}: pass recipe run directories."
+        )
+    groups = defaultdict(list)
+    for run_dir in run_dirs:
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+        with open(run_dir / "eval.csv") as f:
+            rows = list(csv.DictReader(f))
+        # A resumed run may repeat evaluations after its checkpoint: keep the last one.
+        by_frame = {int(r["frames"]): float(r["return_mean"]) for r in rows}
+        frames = np.array(sorted(by_frame))
+        groups[(cfg["env"]["name"], _label(cfg))].append(
+            {
+                "frames": frames,
+                "returns": np.array([by_frame[f] for f in frames]),
+                "seed": cfg["seed"],
+                "action_repeat": cfg["env"]["action_repeat"],
+                "dir": str(run_dir),
+            }
+        )
+    return dict(groups)
+
+
+def _aligned(runs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Every run interpolated on the evaluation frames up to the shortest run's end."""
+    end = min(r["frames"][-1] for r in runs)
+    grid = np.unique(np.concatenate([r["frames"] for r in runs]))
+    grid = grid[grid <= end]
+    return grid, np.stack([np.interp(grid, r["frames"], r["returns"]) for r in runs])
+
+
+def _table(groups, reps: int, seed: int) -> str:
+    lines = [
+        "| task | method | frames | seeds | IQM final return [95% CI] | mean ± std |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (task, method), runs in sorted(groups.items()):
+        grid, scores = _aligned(runs)
+        final = scores[:, -1]
+        low, high = bootstrap_ci([final], reps=reps, seed=seed)
+        lines.append(
+            f"| {task} | {method} | {int(grid[-1])} | {len(runs)} | "
+            f"{iqm(final):.1f} [{low:.1f}, {high:.1f}] | "
+            f"{final.mean():.1f} ± {final.std():.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> str:
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_vlearn.plot", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument(
+        "runs", nargs="+", help="run directories (or folders holding them)"
+    )
+    parser.add_argument("--out", default="results/curves.png", help="PNG path")
+    parser.add_argument(
+        "--table", default=None, help="markdown path; defaults to --out with .md"
+    )
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
+    parser.add_argument("--seed", type=int, default=0, help="bootstrap RNG seed")
+    args = parser.parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = load_runs(args.runs)
+    tasks = sorted({task for task, _ in groups})
+    fig, axes = plt.subplots(
+        1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False
+    )
+    for ax, task in zip(axes[0], tasks):
+        for (t, method), runs in sorted(groups.items()):
+            if t != task:
+                continue
+            grid, scores = _aligned(runs)
+            low, high = bootstrap_ci([scores], reps=args.reps, seed=args.seed)
+            (line,) = ax.plot(grid, iqm(scores), label=f"{method} (n={len(runs)})")
+            ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2)
+        ax.set(
+            title=task,
+            xlabel="frames (simulator steps)",
+            ylabel="eval return (IQM, 95% CI)",
+        )
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        ax.legend()
+    command = "python -m torchrl_vlearn.plot " + " ".join(
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
+    )
+    fig.suptitle(command, fontsize=7)
+    fig.tight_layout()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+    table = f"Made by `{command}`.\n\n{_table(groups, args.reps, args.seed)}\n"
+    table_path = Path(args.table) if args.table else out.with_suffix(".md")
+    table_path.write_text(table)
+    print(table)
+    print(f"Figure: {out}\nTable: {table_path}")
+    return table
+
+
+if __name__ == "__main__":
+    main()
