@@ -60,8 +60,14 @@ from torchrl.envs import (
     TransformedEnv,
 )
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import (
+    IndependentNormal,
+    ProbabilisticActor,
+    TanhNormal,
+    ValueOperator,
+)
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 __all__ = [
     "Agent",
@@ -169,7 +175,11 @@ def _make_single_env(env_cfg: DictConfig, device: str = "cpu") -> TransformedEnv
 
 
 def make_environment(
-    env_cfg: DictConfig, *, num_envs: int = 1, parallel: bool = False, device: str = "cpu"
+    env_cfg: DictConfig,
+    *,
+    num_envs: int = 1,
+    parallel: bool = False,
+    device: str = "cpu",
 ):
     """Build a (batched) environment from the ``env`` config group.
 
@@ -330,10 +340,19 @@ def make_collector(cfg: DictConfig, policy, *, total_steps: int, random_steps: i
             [env_fn] * c.num_workers,
             policy,
             init_random_frames=random_steps // c.num_workers,
+            # Workers act with a private copy, refreshed by update_policy_weights_()
+            # after each round of updates, never with half-written weights.
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             **kwargs,
         )
     else:
-        collector = Collector(env_fn(), policy, init_random_frames=random_steps, **kwargs)
+        collector = Collector(
+            env_fn(),
+            policy,
+            init_random_frames=random_steps,
+            auto_register_policy_transforms=False,  # the actor needs no env transform
+            **kwargs,
+        )
     return collector
 
 
@@ -356,7 +375,9 @@ def make_replay_buffer(rb_cfg: DictConfig, *, batch_size: int, device: str):
     return TensorDictReplayBuffer(storage=storage, batch_size=batch_size)
 
 
-def make_logger(cfg: DictConfig, run_dir: Path, wandb_id: str | None = None) -> Logger | None:
+def make_logger(
+    cfg: DictConfig, run_dir: Path, wandb_id: str | None = None
+) -> Logger | None:
     """One of TorchRL's loggers, writing under ``run_dir``.
 
     ``csv`` writes ``run_dir/scalars/<metric>.csv`` (``step,value`` rows, step = frames).
@@ -454,7 +475,9 @@ def load_checkpoint(path: str | Path, *, algorithm: str) -> dict:
             f"{err}). Point resume= at an intact checkpoint, or drop it to start afresh."
         ) from err
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-        found = state.get("version") if isinstance(state, dict) else type(state).__name__
+        found = (
+            state.get("version") if isinstance(state, dict) else type(state).__name__
+        )
         raise CheckpointError(
             f"resume={str(path)!r} has checkpoint version {found!r}; this harness reads "
             f"version {CHECKPOINT_VERSION}."
@@ -498,11 +521,11 @@ def _set_rng_state(state: dict) -> None:
 
 @dataclass
 class OptimizerGroup:
-    """One optimiser and the loss terms whose gradient it follows.
+    """One optimiser, its parameters and the loss terms it descends.
 
-    Groups step in list order (critic first, SPEC §4). Each group's gradient is taken
-    only w.r.t. its own ``params``, so a term that leaks into other parameters cannot move
-    them.
+    Gradients come from one backward pass through the sum of every group's terms; each
+    group then clips its own gradient norm and steps, in list order (critic first,
+    SPEC §4).
     """
 
     name: str
@@ -560,17 +583,16 @@ def _make_update(agent: Agent, max_grad_norm: float, replay_buffer, prioritized:
 
     def update(batch: TensorDictBase) -> TensorDictBase:
         out = loss_module(batch)
-        metrics = {}
-        for i, group in enumerate(groups):
+        for group in groups:
             group.optimizer.zero_grad(set_to_none=True)
-            total = sum(out[k] for k in group.loss_keys)
-            # Graphs of the terms can share nodes: keep them until the last group.
-            torch.autograd.backward(
-                total, inputs=group.params, retain_graph=i < len(groups) - 1
-            )
+        # One backward through the summed terms: the losses keep their terms apart
+        # (each loss_* reaches only its own parameters; tested with the losses), and one
+        # pass costs half of one pass per group over a shared graph.
+        sum(out[k] for group in groups for k in group.loss_keys).backward()
+        metrics = {}
+        for group in groups:  # in list order: the critic steps first (SPEC §4)
             norm = nn.utils.clip_grad_norm_(group.params, max_grad_norm)
             metrics[f"grad_norm_{group.name}"] = norm
-        for group in groups:
             group.optimizer.step()
         agent.target_updater.step()
         if prioritized:
@@ -586,7 +608,9 @@ def _make_update(agent: Agent, max_grad_norm: float, replay_buffer, prioritized:
     return update
 
 
-def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]) -> dict:
+def train(
+    cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]
+) -> dict:
     """Train, evaluate and checkpoint; returns the run summary (also ``summary.json``).
 
     Args:
@@ -595,19 +619,40 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
     """
     _check_counts(cfg)
     algorithm = cfg.algorithm
-    resume_state = load_checkpoint(cfg.resume, algorithm=algorithm) if cfg.resume else None
+    resume_state = (
+        load_checkpoint(cfg.resume, algorithm=algorithm) if cfg.resume else None
+    )
     device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
 
-    run_dir = Path(resume_state["run_dir"]) if resume_state else _run_dir(cfg, algorithm)
+    if resume_state:  # the run directory holding checkpoints/, even if it was moved
+        ckpt_dir = Path(cfg.resume).resolve().parent
+        in_run_dir = ckpt_dir.name == "checkpoints"
+        run_dir = ckpt_dir.parent if in_run_dir else Path(resume_state["run_dir"])
+    else:
+        run_dir = _run_dir(cfg, algorithm)
     run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(cfg, run_dir / ("config.yaml" if not resume_state else "config_resume.yaml"))
+    OmegaConf.save(
+        cfg, run_dir / ("config.yaml" if not resume_state else "config_resume.yaml")
+    )
 
     ar = cfg.env.action_repeat
     eval_env = make_environment(cfg.env)
     eval_env.set_seed(cfg.seed + 10_000)  # distinct from every training worker's seed
+    # The random-policy baseline comes first, so that it does not depend on how much
+    # randomness the recipe's network initialisation draws: same value for every recipe.
+    random_returns = None
+    if not resume_state:
+        random_returns = evaluate(
+            eval_env,
+            None,
+            episodes=cfg.eval.episodes,
+            max_steps=cfg.eval.max_episode_steps,
+        )
     obs_dim = eval_env.observation_spec["observation"].shape[-1]
     action_spec = eval_env.action_spec_unbatched
     agent = make_agent(cfg, obs_dim, action_spec)
@@ -626,7 +671,9 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
     random_return = None
     wandb_id = None
     if resume_state:
-        _load_module_state("loss module", agent.loss_module, resume_state["loss"], cfg.resume)
+        _load_module_state(
+            "loss module", agent.loss_module, resume_state["loss"], cfg.resume
+        )
         for group in agent.groups:
             _load_module_state(
                 f"{group.name} optimizer",
@@ -638,7 +685,10 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
             replay_buffer.load_state_dict(resume_state["replay_buffer"])
         c = resume_state["counters"]
         frames, updates, next_eval, next_ckpt = (
-            c["frames"], c["updates"], c["next_eval"], c["next_ckpt"]
+            c["frames"],
+            c["updates"],
+            c["next_eval"],
+            c["next_ckpt"],
         )
         random_return = c["random_return"]
         wandb_id = resume_state.get("wandb_id")
@@ -656,7 +706,10 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
     def run_eval() -> float:
         with timeit("eval"):
             returns = evaluate(
-                eval_env, eval_policy, episodes=cfg.eval.episodes, max_steps=max_eval_steps
+                eval_env,
+                eval_policy,
+                episodes=cfg.eval.episodes,
+                max_steps=max_eval_steps,
             )
         mean, std = float(np.mean(returns)), float(np.std(returns))
         _append_eval_row(
@@ -673,11 +726,11 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
         log({"eval/return": mean, "eval/return_std": std})
         return mean
 
-    if random_return is None:
-        returns = evaluate(eval_env, None, episodes=cfg.eval.episodes, max_steps=max_eval_steps)
-        random_return = float(np.mean(returns))
+    if random_returns is not None:
+        random_return = float(np.mean(random_returns))
         log({"eval/random_policy_return": random_return})
-        print(f"Random-policy return: {random_return:.1f} over {len(returns)} episodes.")
+        n = len(random_returns)
+        print(f"Random-policy return: {random_return:.1f} over {n} episodes.")
 
     def checkpoint() -> None:
         with timeit("checkpoint"):
@@ -690,9 +743,13 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
                     "config": OmegaConf.to_container(cfg, resolve=True),
                     "loss": agent.loss_module.state_dict(),
                     "actor": agent.actor.state_dict(),
-                    "optimizers": {g.name: g.optimizer.state_dict() for g in agent.groups},
+                    "optimizers": {
+                        g.name: g.optimizer.state_dict() for g in agent.groups
+                    },
                     "replay_buffer": (
-                        replay_buffer.state_dict() if cfg.checkpoint.replay_buffer else None
+                        replay_buffer.state_dict()
+                        if cfg.checkpoint.replay_buffer
+                        else None
                     ),
                     "counters": {
                         "frames": frames,
@@ -702,7 +759,9 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
                         "random_return": random_return,
                     },
                     "logger_step": frames,
-                    "wandb_id": getattr(getattr(logger, "experiment", None), "id", None),
+                    "wandb_id": getattr(
+                        getattr(logger, "experiment", None), "id", None
+                    ),
                     "rng": _rng_state(),
                 },
             )
@@ -716,18 +775,31 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
         random_steps=random_frames_left // ar,
     )
     # Seeded per run and, after a resume, per restart: never replay the same episodes.
+    # The collector reset its envs when it was built: reset again so the first episode
+    # starts from the seeded state too.
     collector.set_seed(cfg.seed + frames)
+    collector.reset()
     update = _make_update(agent, cfg.optim.max_grad_norm, replay_buffer, prioritized)
+    if cfg.compile.enabled:
+        update = torch.compile(update, mode=cfg.compile.mode)
     updates_per_batch = int(cfg.optim.utd_ratio * cfg.collector.frames_per_batch // ar)
     learning_starts = max(cfg.collector.init_random_frames, cfg.optim.batch_size * ar)
 
     pbar = tqdm.tqdm(
-        total=total_frames, initial=frames, unit="frame", mininterval=cfg.logger.pbar_interval
+        total=total_frames,
+        initial=frames,
+        unit="frame",
+        mininterval=cfg.logger.pbar_interval,
     )
     start, start_frames, last_eval = time.perf_counter(), frames, float("nan")
     timeit.reset()
-    for batch in collector:
+    batches = iter(collector)
+    while True:
         # --- collect -------------------------------------------------------------
+        with timeit("collect"):
+            batch = next(batches, None)
+        if batch is None:  # the collector stops at collector.total_frames
+            break
         batch = batch.reshape(-1)
         if frames < cfg.collector.init_random_frames:
             fill_warmup_log_prob(batch, log_density)
@@ -757,7 +829,9 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
         # --- log -----------------------------------------------------------------
         done = batch["next", "done"].squeeze(-1)
         if done.any():
-            metrics["train/episode_return"] = batch["next", "episode_reward"][done].mean()
+            metrics["train/episode_return"] = batch["next", "episode_reward"][
+                done
+            ].mean()
             metrics["train/episode_length"] = (
                 batch["next", "step_count"][done].float().mean() * ar
             )
@@ -779,7 +853,9 @@ def train(cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent
             while next_eval <= frames:
                 next_eval += cfg.eval.every_frames
         pbar.set_postfix(
-            fps=f"{metrics['time/frames_per_s']:.0f}", eval=f"{last_eval:.1f}", refresh=False
+            fps=f"{metrics['time/frames_per_s']:.0f}",
+            eval=f"{last_eval:.1f}",
+            refresh=False,
         )
         if frames >= next_ckpt or frames >= total_frames:
             while next_ckpt <= frames:

@@ -9,17 +9,18 @@ algorithm: sac     # recipe name, checked against a checkpoint on resume
 seed: 0            # seeds torch/numpy/python, the training envs (seed, seed+1, ...) and eval (seed+10000)
 device: cpu        # training device; empty string: cuda if available, else cpu
 resume: null       # path to a checkpoint (run_dir/checkpoints/last.pt) to continue that run
+num_threads: 1     # torch CPU threads; 1 resists slowdowns on a shared machine; null: torch's default
 
 env:
   library: dm_control      # dm_control | gymnasium | myosuite
   name: cartpole-swingup   # dm_control "domain-task"; a Gymnasium / MyoSuite id, e.g. Humanoid-v5
-  action_repeat: 2         # frames per policy step (the action is repeated, rewards summed)
+  action_repeat: 4         # frames per policy step (the action is repeated, rewards summed)
   max_episode_steps: null  # extra time limit in policy steps; null: the env's own (DMC: 1000 frames)
 
 collector:
-  total_frames: 100000       # frames to collect in the whole run
+  total_frames: 150000       # frames to collect in the whole run (37.5k policy steps at action_repeat 4)
   frames_per_batch: 1000     # frames per collector batch (updates and logging happen per batch)
-  init_random_frames: 20000  # uniform-random frames before learning: 10k transitions at action_repeat 2 (SPEC §4)
+  init_random_frames: 40000  # uniform-random frames before learning: 10k transitions at action_repeat 4 (SPEC §4)
   num_envs: 1                # environments stepped as one batch per collector
   parallel_envs: false       # one process per environment (ParallelEnv) instead of SerialEnv
   num_workers: 1             # > 1: MultiSyncCollector with this many processes
@@ -81,7 +82,7 @@ logger:
     mode: null          # online | offline; null: WANDB_MODE or wandb's default
 
 compile:
-  enabled: false        # torch.compile the loss forward
+  enabled: false        # torch.compile the update step (loss, backward, optimiser steps)
   mode: null            # torch.compile mode
 
 hydra:

@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 from torch import optim
 from torchrl.objectives import SACLoss, SoftUpdate
 
-from recipes.common import Agent, OptimizerGroup, make_actor, make_critic, train
+from recipes.common import Agent, make_actor, make_critic, OptimizerGroup, train
 
 
 def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdate]:
@@ -43,11 +43,23 @@ def make_optimizers(cfg: DictConfig, loss: SACLoss) -> list[OptimizerGroup]:
 
     def group(name, keys, params, lr):
         params = list(params)
-        return OptimizerGroup(name, keys, params, optim.Adam(params, lr=lr, eps=o.adam_eps))
+        return OptimizerGroup(
+            name, keys, params, optim.Adam(params, lr=lr, eps=o.adam_eps)
+        )
 
     groups = [
-        group("critic", ("loss_qvalue",), loss.qvalue_network_params.values(True, True), o.critic_lr),
-        group("actor", ("loss_actor",), loss.actor_network_params.values(True, True), o.actor_lr),
+        group(
+            "critic",
+            ("loss_qvalue",),
+            loss.qvalue_network_params.values(True, True),
+            o.critic_lr,
+        ),
+        group(
+            "actor",
+            ("loss_actor",),
+            loss.actor_network_params.values(True, True),
+            o.actor_lr,
+        ),
     ]
     if not cfg.loss.fixed_alpha:
         groups.append(group("alpha", ("loss_alpha",), [loss.log_alpha], o.alpha_lr))

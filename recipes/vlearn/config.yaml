@@ -1,0 +1,101 @@
+# Vlearn (VLearnLoss + TRPL) in the shared harness: python -m recipes.vlearn.train
+# Every data counter is in frames (simulator steps); a policy step is env.action_repeat
+# frames and one replay transition is one policy step (SPEC §7).
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout
+
+algorithm: vlearn    # recipe name, checked against a checkpoint on resume
+seed: 0            # seeds torch/numpy/python, the training envs (seed, seed+1, ...) and eval (seed+10000)
+device: cpu        # training device; empty string: cuda if available, else cpu
+resume: null       # path to a checkpoint (run_dir/checkpoints/last.pt) to continue that run
+num_threads: 1     # torch CPU threads; 1 resists slowdowns on a shared machine; null: torch's default
+
+env:
+  library: dm_control      # dm_control | gymnasium | myosuite
+  name: cartpole-swingup   # dm_control "domain-task"; a Gymnasium / MyoSuite id, e.g. Humanoid-v5
+  action_repeat: 4         # frames per policy step (the action is repeated, rewards summed)
+  max_episode_steps: null  # extra time limit in policy steps; null: the env's own (DMC: 1000 frames)
+
+collector:
+  total_frames: 150000       # frames to collect in the whole run (37.5k policy steps at action_repeat 4)
+  frames_per_batch: 1000     # frames per collector batch (updates and logging happen per batch)
+  init_random_frames: 40000  # uniform-random frames before learning: 10k transitions at action_repeat 4 (SPEC §4)
+  num_envs: 1                # environments stepped as one batch per collector
+  parallel_envs: false       # one process per environment (ParallelEnv) instead of SerialEnv
+  num_workers: 1             # > 1: MultiSyncCollector with this many processes
+  device: null               # collector (policy) device; null: the env device
+
+replay_buffer:
+  size: 1000000      # transitions kept
+  prioritized: false # TensorDictPrioritizedReplayBuffer, priorities from the loss's td_error
+  alpha: 0.7         # PER priority exponent
+  beta: 0.5          # PER importance-weight exponent
+  device: null       # storage device; null: the training device
+
+optim:
+  batch_size: 256     # transitions per gradient step
+  utd_ratio: 1.0      # gradient steps per policy step (SPEC §4)
+  actor_lr: 3.0e-4    # Adam step size of the actor
+  critic_lr: 3.0e-4   # Adam step size of the V networks
+  adam_eps: 1.0e-8    # Adam epsilon
+  max_grad_norm: 40.0 # gradient-norm clip, per optimiser (SPEC §4)
+  tau: 5.0e-3         # Polyak rate of the target V networks (SPEC §3); not eps = 1 - tau
+
+network:
+  hidden_sizes: [256, 256]   # MLP widths of actor and critics
+  activation: relu           # relu | tanh | elu | silu
+  layer_norm: false          # LayerNorm after each hidden linear layer
+  distribution: tanh_normal  # tanh_normal (squashed into the action box) | normal
+  default_policy_scale: 1.0  # policy std when the scale head outputs 0 (biased softplus)
+  scale_lb: 1.0e-4           # lower bound of the policy std
+
+loss:
+  gamma: 0.99                  # discount per policy step
+  critic_loss: wis             # wis (Vlearn) | vtrace (1-step V-trace baseline) | none (no IS, ablation)
+  num_value_nets: 2            # twin V, min over the ensemble in targets and advantages
+  ratio_clip: 1.0              # importance-weight truncation eps_rho (SPEC §3)
+  trust_region_coef: 1.0       # alpha_TR, weight of d(pi, sg(projected pi)) in the actor loss
+  advantage_normalization: false  # standardise the advantage over the batch
+  entropy_coef: 0.0            # entropy bonus weight (off by default)
+  old_policy_tau: 5.0e-3       # Polyak rate of the old policy pi_old (SPEC §2)
+  old_policy_hard_copy_every: 0  # > 0: copy pi_old from the actor every this many updates instead
+
+projection:
+  kind: kl               # kl | w2 | frobenius | none (no trust region)
+  mean_bound: 0.05       # eps_mu, bound on the mean part of the distance
+  cov_bound: 5.0e-3      # eps_Sigma, bound on the covariance part
+
+eval:
+  every_frames: 10000    # evaluate every this many frames, and at the end
+  episodes: 5            # deterministic episodes per evaluation
+  max_episode_steps: 10000  # safety cap in policy steps; the env's time limit ends episodes first
+  projected_mean: true   # act with the mode of the projected policy; false: the raw actor's mode
+
+checkpoint:
+  every_frames: 50000    # write run_dir/checkpoints/last.pt every this many frames, and at the end
+  replay_buffer: false   # include the replay buffer (exact resume; large for big buffers)
+
+logger:
+  backend: csv          # csv | wandb | tensorboard | none
+  log_dir: runs         # parent of the run directories
+  run_dir: null         # null: log_dir/<algorithm>_<env>_s<seed>_<time>
+  pbar_interval: 1.0    # seconds between progress-bar refreshes
+  wandb:
+    project: torchrl_vlearn
+    entity: null
+    group: null
+    tags: []
+    name: null          # run name; null: the run directory's name
+    mode: null          # online | offline; null: WANDB_MODE or wandb's default
+
+compile:
+  enabled: false        # torch.compile the update step (loss, backward, optimiser steps)
+  mode: null            # torch.compile mode
+
+hydra:
+  run:
+    dir: .              # the harness makes its own run directory (logger.run_dir)
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,156 @@
+"""Vlearn: a state-value critic, importance weights and a TRPL trust region.
+
+``torchrl_vlearn.objectives.VLearnLoss`` in the shared harness (``recipes/common.py``).
+``loss.critic_loss=vtrace`` (1-step V-trace) and ``loss.critic_loss=none`` (no importance
+sampling) are the paper's baselines / ablations with everything else identical.
+
+Usage (from the repository root)::
+
+    python -m recipes.vlearn.train                       # Vlearn on the default task
+    python -m recipes.vlearn.train loss.critic_loss=vtrace
+"""
+
+from __future__ import annotations
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import optim
+from torchrl.objectives import SoftUpdate
+from torchrl_vlearn.modules import TRPLProjection
+from torchrl_vlearn.objectives import VLearnLoss
+
+from recipes.common import Agent, make_actor, make_critic, OptimizerGroup, train
+
+
+class TargetUpdater(SoftUpdate):
+    """Polyak targets: critics at ``tau``, the old policy at ``tau_pi`` (SPEC §2).
+
+    With ``hard_copy_every > 0`` the old policy is instead copied from the actor every
+    that many updates. A ``SoftUpdate`` (which moves every target at one rate) with its
+    own ``step``, so TorchRL knows the targets have an updater.
+    """
+
+    def __init__(
+        self, loss: VLearnLoss, *, tau: float, tau_pi: float, hard_copy_every: int
+    ):
+        super().__init__(loss, tau=tau)
+        self.loss, self.tau, self.tau_pi = loss, tau, tau_pi
+        self.hard_copy_every, self.updates = hard_copy_every, 0
+
+    @torch.no_grad()
+    def step(self) -> None:
+        loss = self.loss
+        loss.target_value_network_params.data.lerp_(
+            loss.value_network_params.data, self.tau
+        )
+        self.updates += 1
+        old, current = (
+            loss.target_actor_network_params.data,
+            loss.actor_network_params.data,
+        )
+        if self.hard_copy_every <= 0:
+            old.lerp_(current, self.tau_pi)
+        elif self.updates % self.hard_copy_every == 0:
+            old.copy_(current)
+
+
+class ProjectedMeanPolicy(TensorDictModuleBase):
+    """Deterministic evaluation policy: the mode of the projected policy (SPEC §4).
+
+    Writes ``action`` from ``observation`` through the loss's own projection of the
+    current policy onto the trust region around the old one.
+    """
+
+    def __init__(self, loss: VLearnLoss, actor) -> None:
+        super().__init__()
+        self.loss = loss
+        self.dist_module = actor.module[-1]  # ProbabilisticTensorDictModule
+        self.action_dim = actor.spec["action"].shape[-1]
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get("observation")
+        # policy_params scores a stored action too; a placeholder serves here.
+        query = tensordict.select("observation").copy()
+        query.set("action", obs.new_zeros(*obs.shape[:-1], self.action_dim))
+        params = self.loss.policy_params(query)
+        dist = self.dist_module.distribution_class(
+            loc=params.get("proj_loc"),
+            scale=params.get("proj_scale"),
+            **self.dist_module.distribution_kwargs,
+        )
+        tensordict.set("action", dist.deterministic_sample)
+        return tensordict
+
+
+def make_loss_module(cfg: DictConfig, actor, value) -> tuple[VLearnLoss, TargetUpdater]:
+    """``VLearnLoss`` with its TRPL projection, and the target / old-policy updater."""
+    p, lc = cfg.projection, cfg.loss
+    projection = None
+    if p.kind != "none":
+        projection = TRPLProjection(p.kind, p.mean_bound, p.cov_bound, cov_type="diag")
+    loss = VLearnLoss(
+        actor,
+        value,
+        projection=projection,
+        num_value_nets=lc.num_value_nets,
+        critic_loss=lc.critic_loss,
+        ratio_clip=lc.ratio_clip,
+        trust_region_coef=lc.trust_region_coef,
+        advantage_normalization=lc.advantage_normalization,
+        entropy_coef=lc.entropy_coef,
+    )
+    loss.make_value_estimator(gamma=lc.gamma)
+    updater = TargetUpdater(
+        loss,
+        tau=cfg.optim.tau,
+        tau_pi=lc.old_policy_tau,
+        hard_copy_every=lc.old_policy_hard_copy_every,
+    )
+    return loss, updater
+
+
+def make_optimizers(cfg: DictConfig, loss: VLearnLoss) -> list[OptimizerGroup]:
+    """Adam for the critics on ``loss_critic`` (first), then the actor on the rest."""
+    o = cfg.optim
+    critic = list(loss.value_network_params.values(True, True))
+    actor = list(loss.actor_network_params.values(True, True))
+    actor_terms = ("loss_actor", "loss_trust_region")
+    if cfg.loss.entropy_coef > 0:
+        actor_terms += ("loss_entropy",)
+    return [
+        OptimizerGroup(
+            "critic",
+            ("loss_critic",),
+            critic,
+            optim.Adam(critic, lr=o.critic_lr, eps=o.adam_eps),
+        ),
+        OptimizerGroup(
+            "actor",
+            actor_terms,
+            actor,
+            optim.Adam(actor, lr=o.actor_lr, eps=o.adam_eps),
+        ),
+    ]
+
+
+def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
+    actor = make_actor(cfg.network, obs_dim, action_spec)
+    value = make_critic(cfg.network, obs_dim)
+    loss, updater = make_loss_module(cfg, actor, value)
+    eval_policy = ProjectedMeanPolicy(loss, actor) if cfg.eval.projected_mean else None
+    return Agent(
+        actor, loss, updater, make_optimizers(cfg, loss), eval_policy=eval_policy
+    )
+
+
+@hydra.main(version_base="1.3", config_path=".", config_name="config")
+def main(cfg: DictConfig) -> dict:
+    return train(cfg, make_agent)
+
+
+if __name__ == "__main__":
+    main()
