@@ -40,6 +40,7 @@ optim:
   critic_lr: 3.0e-4   # Adam step size of the Q networks
   alpha_lr: 3.0e-4    # Adam step size of log(temperature)
   adam_eps: 1.0e-8    # Adam epsilon
+  fused_adam: true    # one fused kernel per parameter group (same maths, faster)
   max_grad_norm: 40.0 # gradient-norm clip, per optimiser (SPEC §4)
   tau: 5.0e-3         # Polyak rate of the target Q networks; not eps = 1 - tau
 

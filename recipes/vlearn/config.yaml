@@ -39,6 +39,7 @@ optim:
   actor_lr: 3.0e-4    # Adam step size of the actor
   critic_lr: 3.0e-4   # Adam step size of the V networks
   adam_eps: 1.0e-8    # Adam epsilon
+  fused_adam: true    # one fused kernel per parameter group (same maths, faster)
   max_grad_norm: 40.0 # gradient-norm clip, per optimiser (SPEC §4)
   tau: 5.0e-3         # Polyak rate of the target V networks (SPEC §3); not eps = 1 - tau
 

@@ -126,13 +126,13 @@ def make_optimizers(cfg: DictConfig, loss: VLearnLoss) -> list[OptimizerGroup]:
             "critic",
             ("loss_critic",),
             critic,
-            optim.Adam(critic, lr=o.critic_lr, eps=o.adam_eps),
+            optim.Adam(critic, lr=o.critic_lr, eps=o.adam_eps, fused=o.fused_adam),
         ),
         OptimizerGroup(
             "actor",
             actor_terms,
             actor,
-            optim.Adam(actor, lr=o.actor_lr, eps=o.adam_eps),
+            optim.Adam(actor, lr=o.actor_lr, eps=o.adam_eps, fused=o.fused_adam),
         ),
     ]
 
