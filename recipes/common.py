@@ -68,6 +68,7 @@ from torchrl.modules import (
 )
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
 from torchrl.weight_update import SharedMemWeightSyncScheme
+from torchrl_vlearn.data import uniform_log_prob
 
 __all__ = [
     "Agent",
@@ -84,7 +85,6 @@ __all__ = [
     "make_replay_buffer",
     "save_checkpoint",
     "train",
-    "uniform_log_density",
 ]
 
 CHECKPOINT_VERSION = 1
@@ -204,12 +204,6 @@ def make_environment(
     creator = EnvCreator(lambda: _make_single_env(env_cfg, device))
     batched = ParallelEnv if parallel else SerialEnv
     return batched(num_envs, creator)
-
-
-def uniform_log_density(action_spec) -> float:
-    """Log density of a uniform action on the spec's box, ``-sum(log(high - low))``."""
-    low, high = action_spec.space.low, action_spec.space.high
-    return float(-torch.log(high - low).sum())
 
 
 def fill_warmup_log_prob(
@@ -658,7 +652,7 @@ def train(
     agent = make_agent(cfg, obs_dim, action_spec)
     agent.loss_module.to(device)
     eval_policy = agent.eval_policy or agent.actor
-    log_density = uniform_log_density(action_spec)
+    log_density = uniform_log_prob(action_spec)
     prioritized = cfg.replay_buffer.prioritized
     replay_buffer = make_replay_buffer(
         cfg.replay_buffer, batch_size=cfg.optim.batch_size, device=device

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torchrl_vlearn.data import uniform_log_prob
 import yaml
 from hydra import compose, initialize_config_dir
 from recipes import common
@@ -145,7 +146,7 @@ class TestWarmup:
     def test_uniform_log_density_is_minus_log_box_volume(self):
         env = common.make_environment(make_cfg("sac", Path("/tmp")).env)
         spec = env.action_spec_unbatched
-        assert common.uniform_log_density(spec) == pytest.approx(-math.log(2.0))
+        assert uniform_log_prob(spec) == pytest.approx(-math.log(2.0))
 
 
 class TestCheckpoint:
