@@ -40,6 +40,8 @@ def run_command(algo: str, task: str, seed: int, run_dir: Path, args, overrides:
         f"env.name={task}", f"env.action_repeat={args.action_repeat}", f"seed={seed}",
         f"collector.total_frames={args.frames}", f"logger.run_dir={run_dir}",
         f"checkpoint.every_frames={args.checkpoint_every}",
+        # SPEC §4: 10k warm-up transitions, whatever the action repeat.
+        f"collector.init_random_frames={args.warmup_transitions * args.action_repeat}",
         *extra, *overrides,
     ]
     checkpoint = run_dir / "checkpoints" / "last.pt"
@@ -79,6 +81,7 @@ def main():
     parser.add_argument("--frames", type=int, default=200_000)
     parser.add_argument("--action-repeat", type=int, default=2)
     parser.add_argument("--checkpoint-every", type=int, default=20_000)
+    parser.add_argument("--warmup-transitions", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time (each uses num_threads)")
     args = parser.parse_args(argv)
     jobs = list(itertools.product(args.algos, args.tasks, args.seeds))

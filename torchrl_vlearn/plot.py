@@ -32,6 +32,7 @@ import argparse
 import csv
 import shlex
 import sys
+import textwrap
 from collections import defaultdict
 from pathlib import Path
 
@@ -191,7 +192,8 @@ def main(argv: list[str] | None = None) -> str:
     command = "python -m torchrl_vlearn.plot " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
     )
-    fig.suptitle(command, fontsize=7)
+    # Wrapped: a command naming several run directories is wider than the figure.
+    fig.suptitle("\n".join(textwrap.wrap(command, 85)), fontsize=7)
     fig.tight_layout()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
