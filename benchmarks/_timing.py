@@ -1,9 +1,10 @@
-"""Timing helpers shared by the benchmark scripts: burn-in, repeats, medians."""
+"""Helpers shared by the benchmark scripts: burn-in, alternating repeats, medians, tables."""
 
 from __future__ import annotations
 
 import statistics
 import time
+from pathlib import Path
 from typing import Callable
 
 
@@ -30,3 +31,11 @@ def median_alternating(fns: dict[str, Callable[[], object]], *, repeats: int, ca
         for name, fn in fns.items():
             samples[name].append(time_call(fn, calls=calls, burn_in=0))
     return {name: statistics.median(values) for name, values in samples.items()}
+
+
+def emit_table(lines: list[str], out: Path | None) -> None:
+    """Print the markdown table and, if ``out`` is given, write it there."""
+    table = "\n".join(lines)
+    print(table)
+    if out:
+        out.write_text(table + "\n")

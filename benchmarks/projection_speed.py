@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import median_alternating  # noqa: E402
+from _timing import emit_table, median_alternating  # noqa: E402
 
 from torchrl_vlearn.modules import GaussianProjection  # noqa: E402
 
@@ -106,10 +106,7 @@ def main():
             f"{row[n] * 1e3:.2f} ({row[n] / row['actor']:.2f}×)" for n in names[1:]
         ]
         lines.append(f"| {row['k']} | {row['mode']} | " + " | ".join(cells) + " |")
-    table = "\n".join(lines)
-    print(table)
-    if args.out:
-        args.out.write_text(table + "\n")
+    emit_table(lines, args.out)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import median_alternating, time_call  # noqa: E402
+from _timing import emit_table, median_alternating, time_call  # noqa: E402
 
 from torchrl_vlearn.modules import GaussianProjection, TRPLProjection  # noqa: E402
 from torchrl_vlearn.objectives import VLearnLoss  # noqa: E402
@@ -232,10 +232,7 @@ def main():
             f"{ups['vlearn'] / bound:.0%} |"
         )
         print(lines[-1], flush=True)
-    table = "\n".join(lines)
-    print(table)
-    if args.out:
-        args.out.write_text(table + "\n")
+    emit_table(lines, args.out)
 
 
 if __name__ == "__main__":
