@@ -449,3 +449,17 @@ class TestTRPLProjectionComposition:
         assert net.weight.grad.abs().sum() > 0
         # The distribution was built from the projected parameters, not the raw ones.
         assert not torch.allclose(td["proj_loc"], td["loc"])
+
+
+class TestStateIndependentScale:
+    @pytest.mark.parametrize("kind", KINDS)
+    def test_projection_of_expanded_state_independent_std_reaches_its_parameter(self, kind):
+        # As AddStateIndependentNormalScale does: one std vector expanded to the batch.
+        log_std = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        loc, _, old_loc, old_scale = far_pair((6,), 3, "diag", seed=7)
+        scale = log_std.exp().expand(6, 3)
+        new_loc, new_scale = GaussianProjection(kind, MEAN_BOUND, COV_BOUND)(loc, scale, old_loc, old_scale)
+        _, cov_d = pm.trust_region_distance(kind, new_loc, new_scale, old_loc, old_scale, "diag")
+        assert torch.all(cov_d <= COV_BOUND * (1 + 1e-4))
+        new_scale.sum().backward()
+        assert torch.isfinite(log_std.grad).all() and log_std.grad.abs().sum() > 0
