@@ -602,6 +602,86 @@ def _make_update(agent: Agent, max_grad_norm: float, replay_buffer, prioritized:
     return update
 
 
+@dataclass
+class Counters:
+    """Where a run stands; checkpointed, so a resumed run continues the same counts."""
+
+    frames: int = 0  # simulator steps collected
+    updates: int = 0  # gradient steps taken
+    next_eval: int = 0  # frame count of the next evaluation
+    next_ckpt: int = 0  # frame count of the next checkpoint
+    random_return: float | None = None  # the random policy's return, measured once
+
+
+def _resolve_run_dir(cfg: DictConfig, algorithm: str, resume_state: dict | None) -> Path:
+    """A new run directory, or on resume the one holding ``checkpoints/`` (even if moved)."""
+    if not resume_state:
+        return _run_dir(cfg, algorithm)
+    ckpt_dir = Path(cfg.resume).resolve().parent
+    if ckpt_dir.name == "checkpoints":
+        return ckpt_dir.parent
+    return Path(resume_state["run_dir"])
+
+
+def _restore(agent: Agent, replay_buffer, state: dict, path) -> Counters:
+    """Load a checkpoint's modules, optimisers, buffer and RNG; return its counters."""
+    _load_module_state("loss module", agent.loss_module, state["loss"], path)
+    for group in agent.groups:
+        _load_module_state(
+            f"{group.name} optimizer",
+            group.optimizer,
+            state["optimizers"][group.name],
+            path,
+        )
+    if state.get("replay_buffer") is not None:
+        replay_buffer.load_state_dict(state["replay_buffer"])
+    _set_rng_state(state["rng"])
+    c = state["counters"]
+    return Counters(
+        c["frames"], c["updates"], c["next_eval"], c["next_ckpt"], c["random_return"]
+    )
+
+
+def _checkpoint_state(
+    cfg: DictConfig, run_dir: Path, agent: Agent, replay_buffer, counters: Counters, logger
+) -> dict:
+    """Everything a resume needs (see :func:`_restore`)."""
+    return {
+        "version": CHECKPOINT_VERSION,
+        "algorithm": cfg.algorithm,
+        "run_dir": str(run_dir),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "loss": agent.loss_module.state_dict(),
+        "actor": agent.actor.state_dict(),
+        "optimizers": {g.name: g.optimizer.state_dict() for g in agent.groups},
+        "replay_buffer": (
+            replay_buffer.state_dict() if cfg.checkpoint.replay_buffer else None
+        ),
+        "counters": {
+            "frames": counters.frames,
+            "updates": counters.updates,
+            "next_eval": counters.next_eval,
+            "next_ckpt": counters.next_ckpt,
+            "random_return": counters.random_return,
+        },
+        "logger_step": counters.frames,
+        "wandb_id": getattr(getattr(logger, "experiment", None), "id", None),
+        "rng": _rng_state(),
+    }
+
+
+def _episode_metrics(batch: TensorDictBase, action_repeat: int) -> dict:
+    """Return and length (in frames) of the training episodes that ended in ``batch``."""
+    done = batch["next", "done"].squeeze(-1)
+    if not done.any():
+        return {}
+    return {
+        "train/episode_return": batch["next", "episode_reward"][done].mean(),
+        "train/episode_length": batch["next", "step_count"][done].float().mean()
+        * action_repeat,
+    }
+
+
 def train(
     cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]
 ) -> dict:
@@ -623,12 +703,7 @@ def train(
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
 
-    if resume_state:  # the run directory holding checkpoints/, even if it was moved
-        ckpt_dir = Path(cfg.resume).resolve().parent
-        in_run_dir = ckpt_dir.name == "checkpoints"
-        run_dir = ckpt_dir.parent if in_run_dir else Path(resume_state["run_dir"])
-    else:
-        run_dir = _run_dir(cfg, algorithm)
+    run_dir = _resolve_run_dir(cfg, algorithm, resume_state)
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(
         cfg, run_dir / ("config.yaml" if not resume_state else "config_resume.yaml")
@@ -659,34 +734,14 @@ def train(
     )
 
     # Counters (frames = simulator steps; steps = policy steps = transitions).
-    frames, updates = 0, 0
-    next_eval = cfg.eval.every_frames
-    next_ckpt = cfg.checkpoint.every_frames
-    random_return = None
+    counters = Counters(next_eval=cfg.eval.every_frames, next_ckpt=cfg.checkpoint.every_frames)
     wandb_id = None
     if resume_state:
-        _load_module_state(
-            "loss module", agent.loss_module, resume_state["loss"], cfg.resume
-        )
-        for group in agent.groups:
-            _load_module_state(
-                f"{group.name} optimizer",
-                group.optimizer,
-                resume_state["optimizers"][group.name],
-                cfg.resume,
-            )
-        if resume_state.get("replay_buffer") is not None:
-            replay_buffer.load_state_dict(resume_state["replay_buffer"])
-        c = resume_state["counters"]
-        frames, updates, next_eval, next_ckpt = (
-            c["frames"],
-            c["updates"],
-            c["next_eval"],
-            c["next_ckpt"],
-        )
-        random_return = c["random_return"]
+        counters = _restore(agent, replay_buffer, resume_state, cfg.resume)
         wandb_id = resume_state.get("wandb_id")
-        _set_rng_state(resume_state["rng"])
+    frames, updates = counters.frames, counters.updates
+    next_eval, next_ckpt = counters.next_eval, counters.next_ckpt
+    random_return = counters.random_return
     logger = make_logger(cfg, run_dir, wandb_id=wandb_id)
 
     def log(metrics: dict) -> None:
@@ -728,37 +783,9 @@ def train(
 
     def checkpoint() -> None:
         with timeit("checkpoint"):
-            save_checkpoint(
-                run_dir / "checkpoints" / "last.pt",
-                {
-                    "version": CHECKPOINT_VERSION,
-                    "algorithm": algorithm,
-                    "run_dir": str(run_dir),
-                    "config": OmegaConf.to_container(cfg, resolve=True),
-                    "loss": agent.loss_module.state_dict(),
-                    "actor": agent.actor.state_dict(),
-                    "optimizers": {
-                        g.name: g.optimizer.state_dict() for g in agent.groups
-                    },
-                    "replay_buffer": (
-                        replay_buffer.state_dict()
-                        if cfg.checkpoint.replay_buffer
-                        else None
-                    ),
-                    "counters": {
-                        "frames": frames,
-                        "updates": updates,
-                        "next_eval": next_eval,
-                        "next_ckpt": next_ckpt,
-                        "random_return": random_return,
-                    },
-                    "logger_step": frames,
-                    "wandb_id": getattr(
-                        getattr(logger, "experiment", None), "id", None
-                    ),
-                    "rng": _rng_state(),
-                },
-            )
+            counters = Counters(frames, updates, next_eval, next_ckpt, random_return)
+            state = _checkpoint_state(cfg, run_dir, agent, replay_buffer, counters, logger)
+            save_checkpoint(run_dir / "checkpoints" / "last.pt", state)
 
     total_frames = cfg.collector.total_frames
     random_frames_left = max(0, cfg.collector.init_random_frames - frames)
@@ -821,14 +848,7 @@ def train(
         collector.update_policy_weights_()
 
         # --- log -----------------------------------------------------------------
-        done = batch["next", "done"].squeeze(-1)
-        if done.any():
-            metrics["train/episode_return"] = batch["next", "episode_reward"][
-                done
-            ].mean()
-            metrics["train/episode_length"] = (
-                batch["next", "step_count"][done].float().mean() * ar
-            )
+        metrics.update(_episode_metrics(batch, ar))
         elapsed = time.perf_counter() - start
         metrics.update(
             {
