@@ -18,7 +18,9 @@ def time_call(fn: Callable[[], object], *, calls: int, burn_in: int = 3) -> floa
     return (time.perf_counter() - start) / calls
 
 
-def median_alternating(fns: dict[str, Callable[[], object]], *, repeats: int, calls: int) -> dict[str, float]:
+def median_alternating(
+    fns: dict[str, Callable[[], object]], *, repeats: int, calls: int
+) -> dict[str, float]:
     """Median seconds per call of each function, the functions alternating every repeat.
 
     Alternating spreads machine noise (other processes, frequency changes) evenly over the

@@ -33,16 +33,24 @@ ALGORITHMS = {
 DEFAULT_TASKS = ["cheetah-run", "humanoid-stand", "dog-stand"]
 
 
-def run_command(algo: str, task: str, seed: int, run_dir: Path, args, overrides: list[str]) -> list[str]:
+def run_command(
+    algo: str, task: str, seed: int, run_dir: Path, args, overrides: list[str]
+) -> list[str]:
     module, extra = ALGORITHMS[algo]
     cmd = [
-        sys.executable, "-m", module,
-        f"env.name={task}", f"env.action_repeat={args.action_repeat}", f"seed={seed}",
-        f"collector.total_frames={args.frames}", f"logger.run_dir={run_dir}",
+        sys.executable,
+        "-m",
+        module,
+        f"env.name={task}",
+        f"env.action_repeat={args.action_repeat}",
+        f"seed={seed}",
+        f"collector.total_frames={args.frames}",
+        f"logger.run_dir={run_dir}",
         f"checkpoint.every_frames={args.checkpoint_every}",
         # SPEC §4: 10k warm-up transitions, whatever the action repeat.
         f"collector.init_random_frames={args.warmup_transitions * args.action_repeat}",
-        *extra, *overrides,
+        *extra,
+        *overrides,
     ]
     checkpoint = run_dir / "checkpoints" / "last.pt"
     if checkpoint.exists():
@@ -72,20 +80,36 @@ def main():
     argv = sys.argv[1:]
     overrides = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--results", type=Path, default=Path("results/learning"))
     parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
-    parser.add_argument("--algos", nargs="+", default=["vlearn", "sac"], choices=list(ALGORITHMS))
-    parser.add_argument("--vtrace-tasks", nargs="*", default=["dog-stand"], help="tasks that also get V-trace")
+    parser.add_argument(
+        "--algos", nargs="+", default=["vlearn", "sac"], choices=list(ALGORITHMS)
+    )
+    parser.add_argument(
+        "--vtrace-tasks",
+        nargs="*",
+        default=["dog-stand"],
+        help="tasks that also get V-trace",
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--frames", type=int, default=200_000)
     parser.add_argument("--action-repeat", type=int, default=2)
     parser.add_argument("--checkpoint-every", type=int, default=20_000)
     parser.add_argument("--warmup-transitions", type=int, default=10_000)
-    parser.add_argument("--jobs", type=int, default=1, help="runs at a time (each uses num_threads)")
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="runs at a time (each uses num_threads)"
+    )
     args = parser.parse_args(argv)
     jobs = list(itertools.product(args.algos, args.tasks, args.seeds))
-    jobs += [("vtrace", task, seed) for task in args.vtrace_tasks for seed in args.seeds if "vtrace" not in args.algos]
+    jobs += [
+        ("vtrace", task, seed)
+        for task in args.vtrace_tasks
+        for seed in args.seeds
+        if "vtrace" not in args.algos
+    ]
     print(f"{len(jobs)} runs into {args.results}", flush=True)
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         for message in pool.map(lambda job: run_one(job, args, overrides), jobs):

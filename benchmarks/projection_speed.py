@@ -34,7 +34,12 @@ def make_inputs(batch: int, k: int, cov_type: str, device: str):
     else:
         scale, old_scale = torch.diag_embed(std), torch.diag_embed(old_std)
     to = lambda t: t.to(device)  # noqa: E731
-    return to(loc).requires_grad_(), to(scale).requires_grad_(), to(old_loc), to(old_scale)
+    return (
+        to(loc).requires_grad_(),
+        to(scale).requires_grad_(),
+        to(old_loc),
+        to(old_scale),
+    )
 
 
 def projection_step(kind, cov_type, batch, k, device, compiled):
@@ -53,7 +58,10 @@ def projection_step(kind, cov_type, batch, k, device, compiled):
 
 def actor_step(obs_dim, k, batch, device, compiled):
     net = torch.nn.Sequential(
-        torch.nn.Linear(obs_dim, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
+        torch.nn.Linear(obs_dim, 256),
+        torch.nn.ReLU(),
+        torch.nn.Linear(256, 256),
+        torch.nn.ReLU(),
         torch.nn.Linear(256, 2 * k),
     ).to(device)
     obs = torch.randn(batch, obs_dim, device=device)
@@ -67,16 +75,24 @@ def actor_step(obs_dim, k, batch, device, compiled):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--dims", type=int, nargs="+", default=[6, 21, 38, 39, 100])
     parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--obs-dim", type=int, default=223, help="actor input size (DMC dog: 223)")
+    parser.add_argument(
+        "--obs-dim", type=int, default=223, help="actor input size (DMC dog: 223)"
+    )
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--calls", type=int, default=10)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--compile", action="store_true", help="also time torch.compile")
-    parser.add_argument("--out", type=Path, default=None, help="write the markdown table here")
+    parser.add_argument(
+        "--compile", action="store_true", help="also time torch.compile"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="write the markdown table here"
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -84,14 +100,28 @@ def main():
     rows = []
     for k in args.dims:
         for compiled in modes:
-            fns = {"actor": actor_step(args.obs_dim, k, args.batch, args.device, compiled)}
+            fns = {
+                "actor": actor_step(args.obs_dim, k, args.batch, args.device, compiled)
+            }
             for kind in ("kl", "w2", "frobenius"):
                 for cov_type in ("diag", "full"):
-                    fns[f"{kind}/{cov_type}"] = projection_step(kind, cov_type, args.batch, k, args.device, compiled)
+                    fns[f"{kind}/{cov_type}"] = projection_step(
+                        kind, cov_type, args.batch, k, args.device, compiled
+                    )
             times = median_alternating(fns, repeats=args.repeats, calls=args.calls)
             row = {"k": k, "mode": "compiled" if compiled else "eager", **times}
             rows.append(row)
-            print(" ".join(f"{key}={value * 1e3:.3f}ms" if isinstance(value, float) else f"{key}={value}" for key, value in row.items()), flush=True)
+            print(
+                " ".join(
+                    (
+                        f"{key}={value * 1e3:.3f}ms"
+                        if isinstance(value, float)
+                        else f"{key}={value}"
+                    )
+                    for key, value in row.items()
+                ),
+                flush=True,
+            )
     names = [n for n in rows[0] if n not in ("k", "mode")]
     lines = [
         f"Forward+backward milliseconds per call (median of {args.repeats} alternating repeats of {args.calls} calls), "

@@ -43,7 +43,12 @@ HIDDEN = (256, 256)
 
 def make_actor(obs_dim: int, act_dim: int) -> ProbabilisticActor:
     net = torch.nn.Sequential(
-        MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=HIDDEN, activation_class=torch.nn.ReLU),
+        MLP(
+            in_features=obs_dim,
+            out_features=2 * act_dim,
+            num_cells=HIDDEN,
+            activation_class=torch.nn.ReLU,
+        ),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0"),
     )
     return ProbabilisticActor(
@@ -57,7 +62,9 @@ def make_actor(obs_dim: int, act_dim: int) -> ProbabilisticActor:
 
 def make_batch(obs_dim: int, act_dim: int, batch: int, actor) -> TensorDict:
     g = torch.Generator().manual_seed(0)
-    td = TensorDict(observation=torch.randn(batch, obs_dim, generator=g), batch_size=[batch])
+    td = TensorDict(
+        observation=torch.randn(batch, obs_dim, generator=g), batch_size=[batch]
+    )
     with torch.no_grad():
         td = actor(td)
     td["next"] = TensorDict(
@@ -74,14 +81,25 @@ def vlearn_update(obs_dim, act_dim, batch, compiled):
     torch.manual_seed(0)
     actor = make_actor(obs_dim, act_dim)
     critic = ValueOperator(
-        MLP(in_features=obs_dim, out_features=1, num_cells=HIDDEN, activation_class=torch.nn.ReLU),
+        MLP(
+            in_features=obs_dim,
+            out_features=1,
+            num_cells=HIDDEN,
+            activation_class=torch.nn.ReLU,
+        ),
         in_keys=["observation"],
     )
-    loss = VLearnLoss(actor, critic, projection=TRPLProjection("kl", 0.05, 0.005), check_inputs=False)
+    loss = VLearnLoss(
+        actor, critic, projection=TRPLProjection("kl", 0.05, 0.005), check_inputs=False
+    )
     loss.make_value_estimator(gamma=0.99)
     # fused Adam: one kernel per parameter group (on CPU 4x faster than foreach here).
-    critic_opt = torch.optim.Adam(loss.value_network_params.values(True, True), lr=3e-4, fused=True)
-    actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-4, fused=True)
+    critic_opt = torch.optim.Adam(
+        loss.value_network_params.values(True, True), lr=3e-4, fused=True
+    )
+    actor_opt = torch.optim.Adam(
+        loss.actor_network_params.values(True, True), lr=3e-4, fused=True
+    )
     updater = SoftUpdate(loss, tau=5e-3)
     data = make_batch(obs_dim, act_dim, batch, actor)
     critic_params = list(loss.value_network_params.values(True, True))
@@ -106,18 +124,33 @@ def sac_update(obs_dim, act_dim, batch, fused=False):
     torch.manual_seed(0)
     actor = make_actor(obs_dim, act_dim)
     qvalue = ValueOperator(
-        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=HIDDEN, activation_class=torch.nn.ReLU),
+        MLP(
+            in_features=obs_dim + act_dim,
+            out_features=1,
+            num_cells=HIDDEN,
+            activation_class=torch.nn.ReLU,
+        ),
         in_keys=["action", "observation"],
     )
     loss = SACLoss(
-        actor, qvalue, num_qvalue_nets=2, loss_function="l2", delay_actor=False, delay_qvalue=True,
-        alpha_init=1.0, target_entropy=-float(act_dim),
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        delay_actor=False,
+        delay_qvalue=True,
+        alpha_init=1.0,
+        target_entropy=-float(act_dim),
     )
     loss.make_value_estimator(gamma=0.99)
     # TorchRL's recipe uses the default Adam; ``fused`` is our lever, given to SAC too.
     opt = {"fused": True} if fused else {}
-    actor_opt = torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=3e-4, **opt)
-    critic_opt = torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=3e-4, **opt)
+    actor_opt = torch.optim.Adam(
+        list(loss.actor_network_params.flatten_keys().values()), lr=3e-4, **opt
+    )
+    critic_opt = torch.optim.Adam(
+        list(loss.qvalue_network_params.flatten_keys().values()), lr=3e-4, **opt
+    )
     alpha_opt = torch.optim.Adam([loss.log_alpha], lr=3e-4, **opt)
     updater = SoftUpdate(loss, eps=0.995)
     data = make_batch(obs_dim, act_dim, batch, actor)
@@ -184,7 +217,9 @@ def matmul_throughput(obs_dim: int, batch: int) -> float:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=7)
@@ -222,7 +257,8 @@ def main():
         ups = {name: 1.0 / t for name, t in times.items()}
         compiled = (
             f"{ups['vlearn-compiled']:.1f} | {ups['vlearn-compiled'] / ups['sac']:.2f}×"
-            if args.compile else "— | —"
+            if args.compile
+            else "— | —"
         )
         lines.append(
             f"| {size} ({obs_dim}, {act_dim}) | {ups['sac']:.1f} | {ups['sac-fused-adam']:.1f} | "

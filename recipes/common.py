@@ -613,7 +613,9 @@ class Counters:
     random_return: float | None = None  # the random policy's return, measured once
 
 
-def _resolve_run_dir(cfg: DictConfig, algorithm: str, resume_state: dict | None) -> Path:
+def _resolve_run_dir(
+    cfg: DictConfig, algorithm: str, resume_state: dict | None
+) -> Path:
     """A new run directory, or on resume the one holding ``checkpoints/`` (even if moved)."""
     if not resume_state:
         return _run_dir(cfg, algorithm)
@@ -643,7 +645,12 @@ def _restore(agent: Agent, replay_buffer, state: dict, path) -> Counters:
 
 
 def _checkpoint_state(
-    cfg: DictConfig, run_dir: Path, agent: Agent, replay_buffer, counters: Counters, logger
+    cfg: DictConfig,
+    run_dir: Path,
+    agent: Agent,
+    replay_buffer,
+    counters: Counters,
+    logger,
 ) -> dict:
     """Everything a resume needs (see :func:`_restore`)."""
     return {
@@ -734,7 +741,9 @@ def train(
     )
 
     # Counters (frames = simulator steps; steps = policy steps = transitions).
-    counters = Counters(next_eval=cfg.eval.every_frames, next_ckpt=cfg.checkpoint.every_frames)
+    counters = Counters(
+        next_eval=cfg.eval.every_frames, next_ckpt=cfg.checkpoint.every_frames
+    )
     wandb_id = None
     if resume_state:
         counters = _restore(agent, replay_buffer, resume_state, cfg.resume)
@@ -784,7 +793,9 @@ def train(
     def checkpoint() -> None:
         with timeit("checkpoint"):
             counters = Counters(frames, updates, next_eval, next_ckpt, random_return)
-            state = _checkpoint_state(cfg, run_dir, agent, replay_buffer, counters, logger)
+            state = _checkpoint_state(
+                cfg, run_dir, agent, replay_buffer, counters, logger
+            )
             save_checkpoint(run_dir / "checkpoints" / "last.pt", state)
 
     total_frames = cfg.collector.total_frames

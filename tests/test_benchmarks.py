@@ -17,34 +17,75 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_script(*args: str) -> None:
-    subprocess.run([sys.executable, *args], cwd=ROOT, check=True, capture_output=True, timeout=600)
+    subprocess.run(
+        [sys.executable, *args], cwd=ROOT, check=True, capture_output=True, timeout=600
+    )
 
 
 def table_numbers(path: Path) -> list[float]:
-    rows = [line for line in path.read_text().splitlines() if line.startswith("| ") and "---" not in line]
+    rows = [
+        line
+        for line in path.read_text().splitlines()
+        if line.startswith("| ") and "---" not in line
+    ]
     return [float(x) for row in rows[1:] for x in re.findall(r"\d+\.\d+", row)]
 
 
 class TestBenchmarkScripts:
     def test_update_speed_writes_finite_table(self, tmp_path):
         out = tmp_path / "update_speed.md"
-        run_script("benchmarks/update_speed.py", "--sizes", "cheetah", "--repeats", "1", "--calls", "1", "--out", str(out))
+        run_script(
+            "benchmarks/update_speed.py",
+            "--sizes",
+            "cheetah",
+            "--repeats",
+            "1",
+            "--calls",
+            "1",
+            "--out",
+            str(out),
+        )
         numbers = table_numbers(out)
         assert numbers and all(math.isfinite(x) and x > 0 for x in numbers)
 
     def test_projection_speed_writes_finite_table(self, tmp_path):
         out = tmp_path / "projection_speed.md"
-        run_script("benchmarks/projection_speed.py", "--dims", "2", "--repeats", "1", "--calls", "1", "--out", str(out))
+        run_script(
+            "benchmarks/projection_speed.py",
+            "--dims",
+            "2",
+            "--repeats",
+            "1",
+            "--calls",
+            "1",
+            "--out",
+            str(out),
+        )
         numbers = table_numbers(out)
         assert len(numbers) >= 7 and all(math.isfinite(x) and x > 0 for x in numbers)
 
     @pytest.mark.slow
     def test_learning_driver_runs_then_skips_finished_runs(self, tmp_path):
         args = [
-            "benchmarks/learning.py", "--results", str(tmp_path), "--tasks", "cartpole-swingup",
-            "--algos", "vlearn", "--vtrace-tasks", "--seeds", "0", "--frames", "600",
-            "--warmup-transitions", "100", "--", "collector.frames_per_batch=200",
-            "network.hidden_sizes=[16,16]", "eval.every_frames=600", "eval.episodes=1",
+            "benchmarks/learning.py",
+            "--results",
+            str(tmp_path),
+            "--tasks",
+            "cartpole-swingup",
+            "--algos",
+            "vlearn",
+            "--vtrace-tasks",
+            "--seeds",
+            "0",
+            "--frames",
+            "600",
+            "--warmup-transitions",
+            "100",
+            "--",
+            "collector.frames_per_batch=200",
+            "network.hidden_sizes=[16,16]",
+            "eval.every_frames=600",
+            "eval.episodes=1",
             "optim.batch_size=32",
         ]
         run_script(*args)
@@ -53,5 +94,11 @@ class TestBenchmarkScripts:
         rows = (run_dir / "eval.csv").read_text().splitlines()
         assert rows[-1].startswith("600,")
         # A second call finds the run finished and does not run it again.
-        out = subprocess.run([sys.executable, *args], cwd=ROOT, check=True, capture_output=True, text=True)
+        out = subprocess.run(
+            [sys.executable, *args],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+            text=True,
+        )
         assert "skip vlearn_cartpole-swingup_s0 (done)" in out.stdout

@@ -19,7 +19,9 @@ COV_TYPES = ["diag", "full"]
 MEAN_BOUND, COV_BOUND = 0.05, 0.005
 
 
-def random_gaussian(batch, k, cov_type, *, scale_range=(0.3, 2.0), generator=None, dtype=torch.float64):
+def random_gaussian(
+    batch, k, cov_type, *, scale_range=(0.3, 2.0), generator=None, dtype=torch.float64
+):
     """Random (loc, scale) with a std vector (diag) or a Cholesky factor (full)."""
     g = generator
     loc = torch.randn(*batch, k, generator=g, dtype=dtype)
@@ -45,7 +47,9 @@ def near_pair(batch, k, cov_type, seed=0):
     g = torch.Generator().manual_seed(seed)
     old_loc, old_scale = random_gaussian(batch, k, cov_type, generator=g)
     loc = old_loc + 1e-3 * torch.randn(old_loc.shape, generator=g, dtype=old_loc.dtype)
-    factor = 1.0 + 1e-3 * torch.rand(old_scale.shape[:-1] + (1,), generator=g, dtype=old_scale.dtype)
+    factor = 1.0 + 1e-3 * torch.rand(
+        old_scale.shape[:-1] + (1,), generator=g, dtype=old_scale.dtype
+    )
     return loc, old_scale * factor, old_loc, old_scale
 
 
@@ -76,10 +80,15 @@ class TestGaussianProjectionInsideTrustRegion:
 
     @pytest.mark.parametrize("cov_type", COV_TYPES)
     @pytest.mark.parametrize("kind", KINDS)
-    def test_projection_at_old_policy_has_finite_identity_gradient(self, kind, cov_type):
+    def test_projection_at_old_policy_has_finite_identity_gradient(
+        self, kind, cov_type
+    ):
         # pi = pi_old exactly: every distance is 0, the classic inf * 0 = NaN trap (SPEC §5).
         old_loc, old_scale = random_gaussian((4,), 3, cov_type, dtype=torch.float32)
-        loc, scale = old_loc.clone().requires_grad_(), old_scale.clone().requires_grad_()
+        loc, scale = (
+            old_loc.clone().requires_grad_(),
+            old_scale.clone().requires_grad_(),
+        )
         proj = GaussianProjection(kind, MEAN_BOUND, COV_BOUND, cov_type=cov_type)
         new_loc, new_scale = proj(loc, scale, old_loc, old_scale)
         (new_loc.sum() + new_scale.sum()).backward()
@@ -90,23 +99,41 @@ class TestGaussianProjectionInsideTrustRegion:
     def test_projection_of_isotropic_full_covariance_has_finite_gradient(self, kind):
         # Equal eigenvalues break a naive eigh backward (1 / (l_i - l_j)); W2 must not.
         old_scale = torch.eye(3, dtype=torch.float64).expand(4, 3, 3)
-        scale = (3.0 * torch.eye(3, dtype=torch.float64)).expand(4, 3, 3).clone().requires_grad_()
+        scale = (
+            (3.0 * torch.eye(3, dtype=torch.float64))
+            .expand(4, 3, 3)
+            .clone()
+            .requires_grad_()
+        )
         loc = torch.zeros(4, 3, dtype=torch.float64, requires_grad=True)
         proj = GaussianProjection(kind, MEAN_BOUND, COV_BOUND, cov_type="full")
-        _, new_scale = proj(loc, scale, torch.zeros(4, 3, dtype=torch.float64), old_scale)
+        _, new_scale = proj(
+            loc, scale, torch.zeros(4, 3, dtype=torch.float64), old_scale
+        )
         new_scale.sum().backward()
         assert torch.isfinite(scale.grad).all() and scale.grad.abs().sum() > 0
 
 
-def _bound_holds_at_equality(kind, cov_type, loc, scale, old_loc, old_scale, mean_bound, cov_bound):
+def _bound_holds_at_equality(
+    kind, cov_type, loc, scale, old_loc, old_scale, mean_bound, cov_bound
+):
     proj = GaussianProjection(kind, mean_bound, cov_bound, cov_type=cov_type)
-    before_mean, before_cov = pm.trust_region_distance(kind, loc, scale, old_loc, old_scale, cov_type)
+    before_mean, before_cov = pm.trust_region_distance(
+        kind, loc, scale, old_loc, old_scale, cov_type
+    )
     new_loc, new_scale = proj(loc, scale, old_loc, old_scale)
-    mean_d, cov_d = pm.trust_region_distance(kind, new_loc, new_scale, old_loc, old_scale, cov_type)
-    for before, after, bound in ((before_mean, mean_d, mean_bound), (before_cov, cov_d, cov_bound)):
+    mean_d, cov_d = pm.trust_region_distance(
+        kind, new_loc, new_scale, old_loc, old_scale, cov_type
+    )
+    for before, after, bound in (
+        (before_mean, mean_d, mean_bound),
+        (before_cov, cov_d, cov_bound),
+    ):
         active = before > bound
         # Projected states sit on the boundary; the others are untouched and already inside.
-        assert torch.all((after[active] - bound).abs() <= 1e-4 * bound), (after[active] / bound)
+        assert torch.all((after[active] - bound).abs() <= 1e-4 * bound), (
+            after[active] / bound
+        )
         assert torch.all(after[~active] <= bound)
         assert torch.allclose(after[~active], before[~active])
 
@@ -122,11 +149,17 @@ class TestGaussianProjectionBounds:
         cov_bound=st.floats(1e-4, 1.0),
         seed=st.integers(0, 2**16),
     )
-    def test_projection_diag_satisfies_bounds(self, kind, k, log_lo, log_width, mean_bound, cov_bound, seed):
+    def test_projection_diag_satisfies_bounds(
+        self, kind, k, log_lo, log_width, mean_bound, cov_bound, seed
+    ):
         hi = min(log_lo + log_width, math.log(1e2))
         rng = (math.exp(log_lo), math.exp(max(hi, log_lo + 1e-6)))
-        loc, scale, old_loc, old_scale = far_pair((16,), k, "diag", seed, scale_range=rng)
-        _bound_holds_at_equality(kind, "diag", loc, scale, old_loc, old_scale, mean_bound, cov_bound)
+        loc, scale, old_loc, old_scale = far_pair(
+            (16,), k, "diag", seed, scale_range=rng
+        )
+        _bound_holds_at_equality(
+            kind, "diag", loc, scale, old_loc, old_scale, mean_bound, cov_bound
+        )
 
     @settings(max_examples=15, deadline=None)
     @given(
@@ -139,28 +172,40 @@ class TestGaussianProjectionBounds:
     def test_projection_full_satisfies_bounds(self, kind, k, log_lo, log_width, seed):
         hi = min(log_lo + log_width, math.log(1e2))
         rng = (math.exp(log_lo), math.exp(max(hi, log_lo + 1e-6)))
-        loc, scale, old_loc, old_scale = far_pair((8,), k, "full", seed, scale_range=rng)
-        _bound_holds_at_equality(kind, "full", loc, scale, old_loc, old_scale, MEAN_BOUND, COV_BOUND)
+        loc, scale, old_loc, old_scale = far_pair(
+            (8,), k, "full", seed, scale_range=rng
+        )
+        _bound_holds_at_equality(
+            kind, "full", loc, scale, old_loc, old_scale, MEAN_BOUND, COV_BOUND
+        )
 
     @pytest.mark.parametrize("kind", KINDS)
     def test_projection_full_satisfies_bounds_at_action_dim_64(self, kind):
         loc, scale, old_loc, old_scale = far_pair((4,), 64, "full", seed=3)
-        _bound_holds_at_equality(kind, "full", loc, scale, old_loc, old_scale, MEAN_BOUND, COV_BOUND)
+        _bound_holds_at_equality(
+            kind, "full", loc, scale, old_loc, old_scale, MEAN_BOUND, COV_BOUND
+        )
 
     @pytest.mark.parametrize("kind", KINDS)
     def test_projection_keeps_arbitrary_leading_batch_dims(self, kind):
         loc, scale, old_loc, old_scale = far_pair((2, 3, 4), 5, "diag")
-        new_loc, new_scale = GaussianProjection(kind, MEAN_BOUND, COV_BOUND)(loc, scale, old_loc, old_scale)
+        new_loc, new_scale = GaussianProjection(kind, MEAN_BOUND, COV_BOUND)(
+            loc, scale, old_loc, old_scale
+        )
         assert new_loc.shape == loc.shape and new_scale.shape == scale.shape
 
     @pytest.mark.parametrize("cov_type", COV_TYPES)
     def test_projection_runs_in_float32(self, cov_type):
-        loc, scale, old_loc, old_scale = (t.float() for t in far_pair((32,), 6, cov_type))
-        new_loc, new_scale = GaussianProjection("kl", MEAN_BOUND, COV_BOUND, cov_type=cov_type)(
-            loc, scale, old_loc, old_scale
+        loc, scale, old_loc, old_scale = (
+            t.float() for t in far_pair((32,), 6, cov_type)
         )
+        new_loc, new_scale = GaussianProjection(
+            "kl", MEAN_BOUND, COV_BOUND, cov_type=cov_type
+        )(loc, scale, old_loc, old_scale)
         assert new_scale.dtype == torch.float32
-        _, cov_d = pm.trust_region_distance("kl", new_loc, new_scale, old_loc, old_scale, cov_type)
+        _, cov_d = pm.trust_region_distance(
+            "kl", new_loc, new_scale, old_loc, old_scale, cov_type
+        )
         assert torch.allclose(cov_d, torch.full_like(cov_d, COV_BOUND), rtol=1e-3)
 
 
@@ -169,7 +214,9 @@ class TestGaussianProjectionOptimality:
 
     def test_kl_diag_multiplier_matches_scipy_root(self):
         loc, scale, old_loc, old_scale = far_pair((6,), 4, "diag", seed=1)
-        new_loc, new_scale = GaussianProjection("kl", MEAN_BOUND, COV_BOUND)(loc, scale, old_loc, old_scale)
+        new_loc, new_scale = GaussianProjection("kl", MEAN_BOUND, COV_BOUND)(
+            loc, scale, old_loc, old_scale
+        )
         for i in range(6):
             var, old_var = scale[i].numpy() ** 2, old_scale[i].numpy() ** 2
 
@@ -199,7 +246,9 @@ class TestGaussianProjectionOptimality:
                 c = proj_cov(eta)
                 _, logdet = np.linalg.slogdet(c)
                 _, old_logdet = np.linalg.slogdet(old_cov)
-                return 0.5 * (np.trace(old_prec @ c) - 4 + old_logdet - logdet) - COV_BOUND
+                return (
+                    0.5 * (np.trace(old_prec @ c) - 4 + old_logdet - logdet) - COV_BOUND
+                )
 
             eta = optimize.brentq(kl_minus_bound, 0.0, 1e8, xtol=1e-14, rtol=1e-14)
             got = (new_scale[i] @ new_scale[i].T).numpy()
@@ -211,41 +260,72 @@ class TestGaussianProjectionOptimality:
         # Gaussian. The objective is the metric each closed form is the projection in: the
         # old Mahalanobis metric for the mean, KL(p || input) for KL (TRPL's I-projection),
         # the precision-scaled sqrt space for W2, Euclidean on the covariance for Frobenius.
-        loc, scale, old_loc, old_scale = (t[0].numpy() for t in far_pair((1,), 2, "diag", seed=4))
+        loc, scale, old_loc, old_scale = (
+            t[0].numpy() for t in far_pair((1,), 2, "diag", seed=4)
+        )
         new_loc, new_scale = GaussianProjection(kind, MEAN_BOUND, COV_BOUND)(
             *(torch.as_tensor(x)[None] for x in (loc, scale, old_loc, old_scale))
         )
 
         def d(part, m, s):
             t = torch.as_tensor
-            return float(pm.trust_region_distance(kind, t(m), t(s), t(old_loc), t(old_scale))[part])
+            return float(
+                pm.trust_region_distance(kind, t(m), t(s), t(old_loc), t(old_scale))[
+                    part
+                ]
+            )
 
         def argmin(objective, x0, part, point):
             res = optimize.minimize(
-                objective, x0, method="SLSQP",
-                constraints=[{"type": "ineq", "fun": lambda x: (MEAN_BOUND, COV_BOUND)[part] - d(part, *point(x))}],
+                objective,
+                x0,
+                method="SLSQP",
+                constraints=[
+                    {
+                        "type": "ineq",
+                        "fun": lambda x: (MEAN_BOUND, COV_BOUND)[part]
+                        - d(part, *point(x)),
+                    }
+                ],
                 options={"ftol": 1e-12, "maxiter": 1000},
             )
             assert res.success, res.message
             return res.x
 
-        mean = argmin(lambda x: float(np.sum(((x - loc) / old_scale) ** 2)), old_loc, 0, lambda x: (x, old_scale))
+        mean = argmin(
+            lambda x: float(np.sum(((x - loc) / old_scale) ** 2)),
+            old_loc,
+            0,
+            lambda x: (x, old_scale),
+        )
         np.testing.assert_allclose(new_loc[0].numpy(), mean, rtol=1e-4, atol=1e-6)
         cov_objectives = {
-            "kl": lambda x: float(pm.cov_distance("kl", torch.as_tensor(np.exp(x)), torch.as_tensor(scale), "diag")),
+            "kl": lambda x: float(
+                pm.cov_distance(
+                    "kl", torch.as_tensor(np.exp(x)), torch.as_tensor(scale), "diag"
+                )
+            ),
             "w2": lambda x: float(np.sum(((np.exp(x) - scale) / old_scale) ** 2)),
             "frobenius": lambda x: float(np.sum((np.exp(2 * x) - scale**2) ** 2)),
         }
-        log_std = argmin(cov_objectives[kind], np.log(old_scale), 1, lambda x: (old_loc, np.exp(x)))
+        log_std = argmin(
+            cov_objectives[kind], np.log(old_scale), 1, lambda x: (old_loc, np.exp(x))
+        )
         np.testing.assert_allclose(new_scale[0].numpy(), np.exp(log_std), rtol=1e-4)
 
     def test_solver_converges_within_default_iterations_over_extreme_ratios(self):
         g = torch.Generator().manual_seed(0)
         log_range = (math.log(1e-3), math.log(1e2))
-        scale = torch.exp(torch.empty(500, 38, dtype=torch.float64).uniform_(*log_range, generator=g))
-        old = torch.exp(torch.empty(500, 38, dtype=torch.float64).uniform_(*log_range, generator=g))
+        scale = torch.exp(
+            torch.empty(500, 38, dtype=torch.float64).uniform_(*log_range, generator=g)
+        )
+        old = torch.exp(
+            torch.empty(500, 38, dtype=torch.float64).uniform_(*log_range, generator=g)
+        )
         for bound in (1e-4, 1e-2, 1.0):
-            _, new_scale = GaussianProjection("kl", 1.0, bound)(torch.zeros(500, 38), scale, torch.zeros(500, 38), old)
+            _, new_scale = GaussianProjection("kl", 1.0, bound)(
+                torch.zeros(500, 38), scale, torch.zeros(500, 38), old
+            )
             cov_d = pm.cov_distance("kl", new_scale, old, "diag")
             assert torch.all((cov_d - bound).abs() <= 1e-4 * bound)
 
@@ -269,8 +349,12 @@ class TestGaussianProjectionGradients:
                 s[..., tril[0], tril[1]] = entries
                 return proj(m, s, old_loc, old_scale)
 
-            inputs = (loc.clone().requires_grad_(), scale[..., tril[0], tril[1]].clone().requires_grad_())
+            inputs = (
+                loc.clone().requires_grad_(),
+                scale[..., tril[0], tril[1]].clone().requires_grad_(),
+            )
         else:
+
             def fn(m, s):
                 return proj(m, s, old_loc, old_scale)
 
@@ -288,7 +372,9 @@ class TestGaussianProjectionCompile:
         # float64 for the full case: its Cholesky round trips leave float32 gradients ~1e-3 apart
         # between any two op orderings, compiled or not.
         dtype = torch.float32 if cov_type == "diag" else torch.float64
-        loc, scale, old_loc, old_scale = (t.to(dtype) for t in far_pair((16,), 4, cov_type, seed=6))
+        loc, scale, old_loc, old_scale = (
+            t.to(dtype) for t in far_pair((16,), 4, cov_type, seed=6)
+        )
         proj = GaussianProjection("kl", MEAN_BOUND, COV_BOUND, cov_type=cov_type)
         proj(loc, scale, old_loc, old_scale)  # first eager call runs the value checks
 
@@ -311,15 +397,23 @@ class TestEntropyControl:
         loc, scale, old_loc, old_scale = near_pair((5,), 3, "diag")
         entropy = pm.gaussian_entropy(scale)
         target = float(entropy.max()) + 1.0
-        proj = GaussianProjection("kl", MEAN_BOUND, COV_BOUND, entropy_control=EntropyControl(target))
+        proj = GaussianProjection(
+            "kl", MEAN_BOUND, COV_BOUND, entropy_control=EntropyControl(target)
+        )
         _, new_scale = proj(loc, scale, old_loc, old_scale)
-        torch.testing.assert_close(pm.gaussian_entropy(new_scale), torch.full((5,), target, dtype=scale.dtype))
+        torch.testing.assert_close(
+            pm.gaussian_entropy(new_scale), torch.full((5,), target, dtype=scale.dtype)
+        )
 
     def test_entropy_control_inequality_leaves_high_entropy_alone(self):
         loc, scale, old_loc, old_scale = near_pair((5,), 3, "full")
         target = float(pm.gaussian_entropy(scale, "full").min()) - 1.0
         proj = GaussianProjection(
-            "kl", MEAN_BOUND, COV_BOUND, cov_type="full", entropy_control=EntropyControl(target)
+            "kl",
+            MEAN_BOUND,
+            COV_BOUND,
+            cov_type="full",
+            entropy_control=EntropyControl(target),
         )
         assert torch.equal(proj(loc, scale, old_loc, old_scale)[1], scale)
 
@@ -327,22 +421,37 @@ class TestEntropyControl:
         loc, scale, old_loc, old_scale = near_pair((5,), 3, "diag")
         target = float(pm.gaussian_entropy(scale).min()) - 1.0
         control = EntropyControl(target, equality=True)
-        _, new_scale = GaussianProjection("kl", MEAN_BOUND, COV_BOUND, entropy_control=control)(
-            loc, scale, old_loc, old_scale
+        _, new_scale = GaussianProjection(
+            "kl", MEAN_BOUND, COV_BOUND, entropy_control=control
+        )(loc, scale, old_loc, old_scale)
+        torch.testing.assert_close(
+            pm.gaussian_entropy(new_scale), torch.full((5,), target, dtype=scale.dtype)
         )
-        torch.testing.assert_close(pm.gaussian_entropy(new_scale), torch.full((5,), target, dtype=scale.dtype))
 
     @pytest.mark.parametrize(
         "schedule, expected",
-        [("constant", [0.0, 0.0, 0.0]), ("linear", [2.0, 1.0, 0.0]), ("exponential", [2.0, 1.0, 0.5])],
+        [
+            ("constant", [0.0, 0.0, 0.0]),
+            ("linear", [2.0, 1.0, 0.0]),
+            ("exponential", [2.0, 1.0, 0.5]),
+        ],
     )
     def test_entropy_schedule_values(self, schedule, expected):
-        control = EntropyControl(0.0, initial=2.0, schedule=schedule, total_steps=2, decay=0.5)
+        control = EntropyControl(
+            0.0, initial=2.0, schedule=schedule, total_steps=2, decay=0.5
+        )
         got = [float(control.bound(torch.tensor(t))) for t in range(3)]
         assert got == pytest.approx(expected)
 
     def test_projection_step_advances_entropy_schedule(self):
-        proj = TRPLProjection("kl", MEAN_BOUND, COV_BOUND, entropy_control=EntropyControl(0.0, initial=1.0, schedule="linear", total_steps=4))
+        proj = TRPLProjection(
+            "kl",
+            MEAN_BOUND,
+            COV_BOUND,
+            entropy_control=EntropyControl(
+                0.0, initial=1.0, schedule="linear", total_steps=4
+            ),
+        )
         proj.step()
         proj.step()
         assert int(proj.projection.entropy_step) == 2
@@ -370,17 +479,23 @@ class TestProjectionErrors:
         scale = scale.clone()
         scale[1, 0] = bad
         with pytest.raises(ValueError, match="scale must be finite"):
-            GaussianProjection("kl", MEAN_BOUND, COV_BOUND)(loc, scale, old_loc, old_scale)
+            GaussianProjection("kl", MEAN_BOUND, COV_BOUND)(
+                loc, scale, old_loc, old_scale
+            )
 
     def test_full_cov_with_vector_scale_raises_shape_error(self):
         loc, scale, old_loc, old_scale = near_pair((3,), 2, "diag")
         with pytest.raises(ValueError, match=r"scale_tril has shape \(3, 2\)"):
-            GaussianProjection("kl", MEAN_BOUND, COV_BOUND, cov_type="full")(loc, scale, old_loc, old_scale)
+            GaussianProjection("kl", MEAN_BOUND, COV_BOUND, cov_type="full")(
+                loc, scale, old_loc, old_scale
+            )
 
     def test_mismatched_old_shapes_raise(self):
         loc, scale, old_loc, old_scale = near_pair((3,), 2, "diag")
         with pytest.raises(ValueError, match="old parameters"):
-            GaussianProjection("kl", MEAN_BOUND, COV_BOUND)(loc, scale, old_loc[:2], old_scale[:2])
+            GaussianProjection("kl", MEAN_BOUND, COV_BOUND)(
+                loc, scale, old_loc[:2], old_scale[:2]
+            )
 
     def test_missing_tensordict_key_raises_naming_it(self):
         from tensordict import TensorDict
@@ -407,11 +522,16 @@ class TestTRPLProjectionComposition:
             if cov_type == "diag":
                 return loc, torch.nn.functional.softplus(raw) + 1e-3
             raw = raw.reshape(*raw.shape[:-1], k, k)
-            diag = torch.nn.functional.softplus(torch.diagonal(raw, dim1=-2, dim2=-1)) + 1e-3
+            diag = (
+                torch.nn.functional.softplus(torch.diagonal(raw, dim1=-2, dim2=-1))
+                + 1e-3
+            )
             return loc, torch.tril(raw, -1) + torch.diag_embed(diag)
 
         params = TensorDictModule(
-            lambda obs_: split(net(obs_)), in_keys=["observation"], out_keys=["loc", scale_key]
+            lambda obs_: split(net(obs_)),
+            in_keys=["observation"],
+            out_keys=["loc", scale_key],
         )
         proj = TRPLProjection("kl", MEAN_BOUND, COV_BOUND, cov_type=cov_type)
         actor = ProbabilisticActor(
@@ -424,14 +544,21 @@ class TestTRPLProjectionComposition:
 
     @pytest.mark.parametrize(
         "cov_type, dist_name",
-        [("diag", "IndependentNormal"), ("diag", "TanhNormal"), ("full", "MultivariateNormal")],
+        [
+            ("diag", "IndependentNormal"),
+            ("diag", "TanhNormal"),
+            ("full", "MultivariateNormal"),
+        ],
     )
     def test_projected_actor_log_prob_is_differentiable(self, cov_type, dist_name):
         from tensordict import TensorDict
         from torchrl.modules import IndependentNormal, TanhNormal
 
-        dist_class = {"IndependentNormal": IndependentNormal, "TanhNormal": TanhNormal,
-                      "MultivariateNormal": torch.distributions.MultivariateNormal}[dist_name]
+        dist_class = {
+            "IndependentNormal": IndependentNormal,
+            "TanhNormal": TanhNormal,
+            "MultivariateNormal": torch.distributions.MultivariateNormal,
+        }[dist_name]
         torch.manual_seed(0)
         actor, net, scale_key = self._actor(cov_type, dist_class)
         obs = torch.randn(8, 4)
@@ -440,7 +567,10 @@ class TestTRPLProjectionComposition:
         with torch.no_grad():
             loc, scale = actor.module[0].module[0](old)["loc"], old[scale_key]
         td = TensorDict(
-            observation=obs, old_loc=loc + 1.0, **{f"old_{scale_key}": 2.0 * scale}, batch_size=[8]
+            observation=obs,
+            old_loc=loc + 1.0,
+            **{f"old_{scale_key}": 2.0 * scale},
+            batch_size=[8],
         )
         td = actor(td)
         assert td["action_log_prob"].shape == (8,)
@@ -453,13 +583,19 @@ class TestTRPLProjectionComposition:
 
 class TestStateIndependentScale:
     @pytest.mark.parametrize("kind", KINDS)
-    def test_projection_of_expanded_state_independent_std_reaches_its_parameter(self, kind):
+    def test_projection_of_expanded_state_independent_std_reaches_its_parameter(
+        self, kind
+    ):
         # As AddStateIndependentNormalScale does: one std vector expanded to the batch.
         log_std = torch.zeros(3, dtype=torch.float64, requires_grad=True)
         loc, _, old_loc, old_scale = far_pair((6,), 3, "diag", seed=7)
         scale = log_std.exp().expand(6, 3)
-        new_loc, new_scale = GaussianProjection(kind, MEAN_BOUND, COV_BOUND)(loc, scale, old_loc, old_scale)
-        _, cov_d = pm.trust_region_distance(kind, new_loc, new_scale, old_loc, old_scale, "diag")
+        new_loc, new_scale = GaussianProjection(kind, MEAN_BOUND, COV_BOUND)(
+            loc, scale, old_loc, old_scale
+        )
+        _, cov_d = pm.trust_region_distance(
+            kind, new_loc, new_scale, old_loc, old_scale, "diag"
+        )
         assert torch.all(cov_d <= COV_BOUND * (1 + 1e-4))
         new_scale.sum().backward()
         assert torch.isfinite(log_std.grad).all() and log_std.grad.abs().sum() > 0

@@ -17,6 +17,7 @@ from torchrl_vlearn.objectives import VLearnLoss
 from torchrl_vlearn.objectives._targets import effective_sample_size, importance_weights
 
 from torchrl_vlearn.modules import TRPLProjection
+
 GAMMA = 0.9
 LOSSES = ("loss_critic", "loss_actor", "loss_trust_region")
 pytestmark = pytest.mark.filterwarnings(
@@ -97,9 +98,7 @@ def hand_batch(actor) -> TensorDict:
 
 class TestVLearnLoss:
     @pytest.mark.parametrize("family", ["normal", "tanh", "full"])
-    @pytest.mark.parametrize(
-        "with_projection", [False, True]
-    )
+    @pytest.mark.parametrize("with_projection", [False, True])
     def test_vlearn_loss_on_policy_consistency(self, family, with_projection):
         torch.manual_seed(0)
         actor, critic = make_actor(family), make_critic()
@@ -159,9 +158,7 @@ class TestVLearnLoss:
         torch.testing.assert_close(out["importance_weight_mean"], rho.mean().detach())
         assert out["clip_fraction"].item() == 0.25
 
-    @pytest.mark.parametrize(
-        "with_projection", [False, True]
-    )
+    @pytest.mark.parametrize("with_projection", [False, True])
     def test_vlearn_loss_actor_matches_hand_computation(
         self, tiny_actor, tiny_critic, with_projection
     ):
@@ -213,9 +210,7 @@ class TestVLearnLoss:
         for grad, expected_grad in zip(grads, expected_grads):
             torch.testing.assert_close(grad, expected_grad)
 
-    @pytest.mark.parametrize(
-        "with_projection", [False, True]
-    )
+    @pytest.mark.parametrize("with_projection", [False, True])
     def test_vlearn_loss_gradient_routing(
         self, tiny_actor, tiny_critic, with_projection
     ):
@@ -457,14 +452,18 @@ class TestVLearnLossDiagnostics:
         def dist(loc, scale):
             if family == "full":
                 return torch.distributions.MultivariateNormal(loc, scale_tril=scale)
-            return torch.distributions.Independent(torch.distributions.Normal(loc, scale), 1)
+            return torch.distributions.Independent(
+                torch.distributions.Normal(loc, scale), 1
+            )
 
         projected = dist(policy[keys.proj_loc], policy[keys.proj_scale])
         old = dist(policy[keys.old_loc], policy[keys.old_scale])
         current = dist(policy[keys.loc], policy[keys.scale])
         kl = torch.distributions.kl_divergence
         torch.testing.assert_close(out["kl_projected_old"], kl(projected, old).mean())
-        torch.testing.assert_close(out["kl_current_projected"], kl(current, projected).mean())
+        torch.testing.assert_close(
+            out["kl_current_projected"], kl(current, projected).mean()
+        )
         torch.testing.assert_close(out["entropy"], projected.entropy().mean())
         # The KL projection bounds KL(projected || old) by mean_bound + cov_bound per state.
         assert bool((kl(projected, old) <= 0.05 + 0.005 + 1e-5).all())

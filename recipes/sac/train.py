@@ -44,7 +44,10 @@ def make_optimizers(cfg: DictConfig, loss: SACLoss) -> list[OptimizerGroup]:
     def group(name, keys, params, lr):
         params = list(params)
         return OptimizerGroup(
-            name, keys, params, optim.Adam(params, lr=lr, eps=o.adam_eps, fused=o.fused_adam)
+            name,
+            keys,
+            params,
+            optim.Adam(params, lr=lr, eps=o.adam_eps, fused=o.fused_adam),
         )
 
     groups = [

@@ -8,7 +8,11 @@ from torchrl_vlearn.modules._projection_math import (
     project as trpl_project,
     trust_region_distance,
 )
-from torchrl_vlearn.modules.trpl import EntropyControl, GaussianProjection, TRPLProjection
+from torchrl_vlearn.modules.trpl import (
+    EntropyControl,
+    GaussianProjection,
+    TRPLProjection,
+)
 
 __all__ = [
     "EntropyControl",

@@ -61,7 +61,9 @@ def _whiten(x: Tensor, old_scale: Tensor, cov_type: str) -> Tensor:
     """:math:`L_o^{-1} x` for a vector ``x`` (diag: elementwise division)."""
     if cov_type == "diag":
         return x / old_scale
-    return torch.linalg.solve_triangular(old_scale, x.unsqueeze(-1), upper=False).squeeze(-1)
+    return torch.linalg.solve_triangular(
+        old_scale, x.unsqueeze(-1), upper=False
+    ).squeeze(-1)
 
 
 def _safe_ratio_sqrt(dist: Tensor, bound: Tensor | float, active: Tensor) -> Tensor:
@@ -70,7 +72,9 @@ def _safe_ratio_sqrt(dist: Tensor, bound: Tensor | float, active: Tensor) -> Ten
     return torch.sqrt(safe / bound) - 1.0
 
 
-def mahalanobis(loc: Tensor, old_loc: Tensor, old_scale: Tensor, cov_type: str) -> Tensor:
+def mahalanobis(
+    loc: Tensor, old_loc: Tensor, old_scale: Tensor, cov_type: str
+) -> Tensor:
     """:math:`(\\mu - \\mu_o)^\\top \\Sigma_o^{-1} (\\mu - \\mu_o)`, shape ``batch``."""
     return _whiten(loc - old_loc, old_scale, cov_type).square().sum(-1)
 
@@ -140,7 +144,9 @@ def cov_distance(kind: str, scale: Tensor, old_scale: Tensor, cov_type: str) -> 
     if kind == "kl":
         whitened = torch.linalg.solve_triangular(old_scale, scale, upper=False)
         trace = whitened.square().sum((-2, -1))
-        return 0.5 * (trace - k + _logdet(old_scale, cov_type) - _logdet(scale, cov_type))
+        return 0.5 * (
+            trace - k + _logdet(old_scale, cov_type) - _logdet(scale, cov_type)
+        )
     if kind == "w2":
         root, old_root = _sqrt_pair(scale, old_scale)
         scaled = torch.linalg.solve(old_root, root)
@@ -151,11 +157,17 @@ def cov_distance(kind: str, scale: Tensor, old_scale: Tensor, cov_type: str) -> 
 
 
 def _sqrt_pair(scale: Tensor, old_scale: Tensor) -> tuple[Tensor, Tensor]:
-    return sqrtm_psd(_covariance(scale, "full")), sqrtm_psd(_covariance(old_scale, "full"))
+    return sqrtm_psd(_covariance(scale, "full")), sqrtm_psd(
+        _covariance(old_scale, "full")
+    )
 
 
 def gaussian_kl(
-    loc: Tensor, scale: Tensor, ref_loc: Tensor, ref_scale: Tensor, cov_type: str = "diag"
+    loc: Tensor,
+    scale: Tensor,
+    ref_loc: Tensor,
+    ref_scale: Tensor,
+    cov_type: str = "diag",
 ) -> tuple[Tensor, Tensor]:
     """:math:`\\mathrm{KL}(p \\| \\mathrm{ref})` of two Gaussians, split into mean and covariance.
 
@@ -219,7 +231,9 @@ def _interpolate(x: Tensor, old_x: Tensor, eta: Tensor, cov_type: str) -> Tensor
     return (x + eta * old_x) / (1.0 + eta)
 
 
-def _select(active: Tensor, projected: Tensor, original: Tensor, cov_type: str) -> Tensor:
+def _select(
+    active: Tensor, projected: Tensor, original: Tensor, cov_type: str
+) -> Tensor:
     mask = active.unsqueeze(-1) if cov_type == "diag" else active[..., None, None]
     return torch.where(mask, projected, original)
 
@@ -228,7 +242,9 @@ def _project_frobenius(scale, old_scale, bound, cov_type):
     dist = cov_distance("frobenius", scale, old_scale, cov_type)
     active = dist > bound
     eta = _safe_ratio_sqrt(dist, bound, active)
-    cov = _interpolate(_covariance(scale, cov_type), _covariance(old_scale, cov_type), eta, cov_type)
+    cov = _interpolate(
+        _covariance(scale, cov_type), _covariance(old_scale, cov_type), eta, cov_type
+    )
     projected = cov.sqrt() if cov_type == "diag" else torch.linalg.cholesky(cov)
     return _select(active, projected, scale, cov_type)
 
@@ -322,9 +338,13 @@ def kl_cov_multiplier(
     with torch.no_grad():
         # The 1-D solve runs in float64: in float32, s - 1 - log s loses the digits the
         # 1e-4 relative tolerance on the bound needs.
-        eigs = _whitened_eigenvalues(scale.detach(), old_scale.detach(), cov_type).double()
+        eigs = _whitened_eigenvalues(
+            scale.detach(), old_scale.detach(), cov_type
+        ).double()
         bound64 = torch.as_tensor(bound, dtype=torch.float64, device=eigs.device)
-        dist, _ = _kl_cov_of_eta(eigs, torch.zeros(eigs.shape[:-1], dtype=eigs.dtype, device=eigs.device))
+        dist, _ = _kl_cov_of_eta(
+            eigs, torch.zeros(eigs.shape[:-1], dtype=eigs.dtype, device=eigs.device)
+        )
         active = dist > bound64
         eta_star = _solve_kl_multiplier(eigs, bound64.expand_as(dist), iters)
         eta_star = torch.where(active, eta_star, torch.zeros_like(eta_star))

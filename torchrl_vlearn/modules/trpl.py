@@ -73,7 +73,9 @@ class EntropyControl:
                 f"EntropyControl schedule={self.schedule!r} needs initial=<entropy at step 0>."
             )
         if self.total_steps < 1:
-            raise ValueError(f"EntropyControl total_steps={self.total_steps} must be >= 1.")
+            raise ValueError(
+                f"EntropyControl total_steps={self.total_steps} must be >= 1."
+            )
         if not 0.0 < self.decay < 1.0:
             raise ValueError(f"EntropyControl decay={self.decay} must lie in (0, 1).")
 
@@ -91,10 +93,14 @@ class EntropyControl:
 def _check_bound(name: str, value) -> float:
     if isinstance(value, Tensor):
         if value.numel() != 1:
-            raise ValueError(f"{name} must be a scalar; got a tensor of shape {tuple(value.shape)}.")
+            raise ValueError(
+                f"{name} must be a scalar; got a tensor of shape {tuple(value.shape)}."
+            )
         value = float(value)
     if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name}={value!r}; expected a finite positive number (e.g. 0.05).")
+        raise ValueError(
+            f"{name}={value!r}; expected a finite positive number (e.g. 0.05)."
+        )
     return float(value)
 
 
@@ -158,12 +164,16 @@ class GaussianProjection(nn.Module):
             raise ValueError(
                 f"cov_type={cov_type!r}; choose 'diag' (std vector) or 'full' (Cholesky factor)."
             )
-        if entropy_control is not None and not isinstance(entropy_control, EntropyControl):
+        if entropy_control is not None and not isinstance(
+            entropy_control, EntropyControl
+        ):
             raise TypeError(
                 f"entropy_control must be an EntropyControl or None; got {type(entropy_control).__name__}."
             )
         if not isinstance(kl_iters, int) or kl_iters < 1:
-            raise ValueError(f"kl_iters={kl_iters!r}; expected a positive int (e.g. 15).")
+            raise ValueError(
+                f"kl_iters={kl_iters!r}; expected a positive int (e.g. 15)."
+            )
         self.kind = kind
         self.cov_type = cov_type
         self.mean_bound = _check_bound("mean_bound", mean_bound)
@@ -204,7 +214,9 @@ class GaussianProjection(nn.Module):
         self, loc: Tensor, scale: Tensor, ref_loc: Tensor, ref_scale: Tensor
     ) -> tuple[Tensor, Tensor]:
         """This kind's distance :math:`d(p, \\mathrm{ref})` as ``(mean_part, cov_part)``."""
-        return pm.trust_region_distance(self.kind, loc, scale, ref_loc, ref_scale, self.cov_type)
+        return pm.trust_region_distance(
+            self.kind, loc, scale, ref_loc, ref_scale, self.cov_type
+        )
 
     def step(self) -> None:
         """Advance the entropy schedule by one step (call once per update)."""
@@ -219,7 +231,9 @@ class GaussianProjection(nn.Module):
         if not control.equality:
             gap = gap.clamp_min(0.0)
         factor = torch.exp(gap / k)
-        factor = factor.unsqueeze(-1) if self.cov_type == "diag" else factor[..., None, None]
+        factor = (
+            factor.unsqueeze(-1) if self.cov_type == "diag" else factor[..., None, None]
+        )
         return scale * factor
 
     def _check_inputs(self, loc, scale, old_loc, old_scale) -> None:
@@ -240,7 +254,11 @@ class GaussianProjection(nn.Module):
         if self._inputs_checked or torch.compiler.is_compiling():
             return
         for key, value in ((name, scale), ("old_" + name, old_scale)):
-            diag = value if self.cov_type == "diag" else torch.diagonal(value, dim1=-2, dim2=-1)
+            diag = (
+                value
+                if self.cov_type == "diag"
+                else torch.diagonal(value, dim1=-2, dim2=-1)
+            )
             if not bool(torch.isfinite(value).all()) or not bool((diag > 0).all()):
                 raise ValueError(
                     f"{key} must be finite with a positive {'entries' if self.cov_type == 'diag' else 'diagonal'}; "
@@ -311,14 +329,22 @@ class TRPLProjection(TensorDictModuleBase):
             kl_iters=kl_iters,
         )
         scale = "scale" if cov_type == "diag" else "scale_tril"
-        in_keys = list(in_keys) if in_keys is not None else ["loc", scale, "old_loc", f"old_{scale}"]
-        out_keys = list(out_keys) if out_keys is not None else ["proj_loc", f"proj_{scale}"]
+        in_keys = (
+            list(in_keys)
+            if in_keys is not None
+            else ["loc", scale, "old_loc", f"old_{scale}"]
+        )
+        out_keys = (
+            list(out_keys) if out_keys is not None else ["proj_loc", f"proj_{scale}"]
+        )
         if len(in_keys) != 4:
             raise ValueError(
                 f"in_keys={in_keys!r}; expected 4 keys: current loc, current {scale}, old loc, old {scale}."
             )
         if len(out_keys) != 2:
-            raise ValueError(f"out_keys={out_keys!r}; expected 2 keys: projected loc and {scale}.")
+            raise ValueError(
+                f"out_keys={out_keys!r}; expected 2 keys: projected loc and {scale}."
+            )
         self.in_keys = in_keys
         self.out_keys = out_keys
 

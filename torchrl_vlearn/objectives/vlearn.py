@@ -458,7 +458,8 @@ class VLearnLoss(LossModule):
             # Online and target critics at s' in one call: stacking the 2N parameter sets
             # costs less than a second vmapped call.
             both = torch.cat(
-                [self.value_network_params.data, self.target_value_network_params.data], 0
+                [self.value_network_params.data, self.target_value_network_params.data],
+                0,
             )
             next_values = self._ensemble(next_states, both)
             n = self.num_value_nets
@@ -621,7 +622,9 @@ class VLearnLoss(LossModule):
             "importance_weight_max": weight.max(),
             "clip_fraction": clip_fraction(log_prob, behaviour, self.ratio_clip),
             "ess": effective_sample_size(weight),
-            "kl_projected_old": sum(gaussian_kl(proj_loc, proj_scale, *old, cov_type)).mean(),
+            "kl_projected_old": sum(
+                gaussian_kl(proj_loc, proj_scale, *old, cov_type)
+            ).mean(),
             "kl_current_projected": sum(
                 gaussian_kl(loc, scale, proj_loc, proj_scale, cov_type)
             ).mean(),
@@ -630,7 +633,9 @@ class VLearnLoss(LossModule):
         # How often each bound binds: the share of states the projection moved.
         projection = self.projection
         if projection is None:
-            out["mean_bound_active"] = out["cov_bound_active"] = torch.zeros_like(weight[0])
+            out["mean_bound_active"] = out["cov_bound_active"] = torch.zeros_like(
+                weight[0]
+            )
         else:
             mean_d, cov_d = trust_region_distance(
                 projection.kind, loc, scale, *old, cov_type
