@@ -417,12 +417,44 @@ def evaluate(env, policy, *, episodes: int, max_steps: int) -> list[float]:
     The policy acts deterministically (the distribution's mode: ``tanh(loc)`` for
     ``TanhNormal``), as SPEC §4 evaluates.
     """
-    returns = []
+    return [
+        float(r["next", "reward"].sum())
+        for r in _rollouts(env, policy, episodes, max_steps)
+    ]
+
+
+def _rollouts(env, policy, episodes: int, max_steps: int) -> list[TensorDictBase]:
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            rollout = env.rollout(max_steps, policy, break_when_any_done=True)
-            returns.append(float(rollout["next", "reward"].sum()))
-    return returns
+        return [
+            env.rollout(max_steps, policy, break_when_any_done=True)
+            for _ in range(episodes)
+        ]
+
+
+def evaluate_with_values(
+    env, policy, value_fn, *, episodes: int, max_steps: int, gamma: float
+) -> tuple[list[float], float]:
+    """Episode returns, and the critic's mean error against Monte-Carlo returns.
+
+    ``value_fn`` maps a rollout (``[T]`` TensorDict) to ``V(s_t)``, ``[T]``. The error is
+    the mean of ``V(s_t) - G_t`` with ``G_t`` the discounted return-to-go in policy steps,
+    over the states with at least ``3 / (1 - gamma)`` steps left before the episode's end
+    (truncation biases ``G_t`` by under ``e^-3`` of the value scale there), or over the
+    first half of the episode if it is shorter.
+    """
+    returns, errors = [], []
+    for rollout in _rollouts(env, policy, episodes, max_steps):
+        reward = rollout["next", "reward"].reshape(-1)
+        returns.append(float(reward.sum()))
+        to_go, running = torch.empty_like(reward), torch.zeros(())
+        for t in range(reward.numel() - 1, -1, -1):
+            running = reward[t] + gamma * running
+            to_go[t] = running
+        usable = max(reward.numel() - int(3 / (1 - gamma)), reward.numel() // 2, 1)
+        with torch.no_grad():
+            values = value_fn(rollout).reshape(-1)
+        errors.append((values[:usable] - to_go[:usable]).mean())
+    return returns, float(torch.stack(errors).mean())
 
 
 # ====================================================================================
@@ -537,6 +569,8 @@ class Agent:
     target_updater: object
     groups: list[OptimizerGroup]
     eval_policy: nn.Module | None = None
+    # rollout -> V(s_t): enables the eval/value_error diagnostic (V against MC returns)
+    value_fn: Callable[[TensorDictBase], torch.Tensor] | None = None
 
 
 def _check_counts(cfg: DictConfig) -> None:
@@ -762,13 +796,20 @@ def train(
     max_eval_steps = cfg.eval.max_episode_steps
 
     def run_eval() -> float:
+        value_error = {}
         with timeit("eval"):
-            returns = evaluate(
-                eval_env,
-                eval_policy,
-                episodes=cfg.eval.episodes,
-                max_steps=max_eval_steps,
-            )
+            kwargs = {"episodes": cfg.eval.episodes, "max_steps": max_eval_steps}
+            if agent.value_fn is None:
+                returns = evaluate(eval_env, eval_policy, **kwargs)
+            else:
+                returns, error = evaluate_with_values(
+                    eval_env,
+                    eval_policy,
+                    agent.value_fn,
+                    gamma=cfg.loss.gamma,
+                    **kwargs,
+                )
+                value_error = {"eval/value_error": error}
         mean, std = float(np.mean(returns)), float(np.std(returns))
         _append_eval_row(
             eval_csv,
@@ -781,7 +822,7 @@ def train(
                 "episodes": len(returns),
             },
         )
-        log({"eval/return": mean, "eval/return_std": std})
+        log({"eval/return": mean, "eval/return_std": std, **value_error})
         return mean
 
     if random_returns is not None:

@@ -110,6 +110,9 @@ class TestSmoke:
             assert len(values) == 3 and all(math.isfinite(v) for _, v in values), key
         for name in ("eval/return", "eval/random_policy_return", "time/update"):
             assert (run_dir / "scalars" / f"{name}.csv").exists(), name
+        if recipe != "sac":  # Vlearn's critic is checked against Monte-Carlo returns
+            errors = read_scalar(run_dir, "eval/value_error")
+            assert len(errors) == 2 and all(math.isfinite(v) for _, v in errors)
 
         # Every optimised parameter moved, and the collector's actor is the trained one.
         for group in agent.groups:
@@ -147,6 +150,35 @@ class TestWarmup:
         env = common.make_environment(make_cfg("sac", Path("/tmp")).env)
         spec = env.action_spec_unbatched
         assert uniform_log_prob(spec) == pytest.approx(-math.log(2.0))
+
+
+class TestEvaluation:
+    def test_value_error_is_zero_for_the_exact_monte_carlo_return(self):
+        import numpy as np
+
+        env = common.make_environment(make_cfg("vlearn", Path("/tmp")).env)
+        env.set_seed(0)
+        gamma = 0.9
+
+        def exact_return_to_go(rollout):  # an independent computation of G_t
+            r = rollout["next", "reward"].reshape(-1).double().numpy()
+            discounts = gamma ** np.arange(len(r))
+            g = [np.sum(r[t:] * discounts[: len(r) - t]) for t in range(len(r))]
+            return torch.tensor(g, dtype=torch.float32)
+
+        returns, error = common.evaluate_with_values(
+            env, None, exact_return_to_go, episodes=2, max_steps=1000, gamma=gamma
+        )
+        assert len(returns) == 2 and error == pytest.approx(0.0, abs=1e-3)
+        _, offset_error = common.evaluate_with_values(
+            env,
+            None,
+            lambda r: exact_return_to_go(r) + 2.0,
+            episodes=1,
+            max_steps=1000,
+            gamma=gamma,
+        )
+        assert offset_error == pytest.approx(2.0, abs=1e-3)
 
 
 class TestCheckpoint:

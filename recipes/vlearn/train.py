@@ -143,7 +143,13 @@ def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
     loss, updater = make_loss_module(cfg, actor, value)
     eval_policy = ProjectedMeanPolicy(loss, actor) if cfg.eval.projected_mean else None
     return Agent(
-        actor, loss, updater, make_optimizers(cfg, loss), eval_policy=eval_policy
+        actor,
+        loss,
+        updater,
+        make_optimizers(cfg, loss),
+        eval_policy=eval_policy,
+        # min over the ensemble, the estimate the advantage uses (SPEC §4)
+        value_fn=lambda rollout: loss.state_values(rollout).min(0).values,
     )
 
 

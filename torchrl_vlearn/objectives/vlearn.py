@@ -471,6 +471,18 @@ class VLearnLoss(LossModule):
                 )
         return values
 
+    def state_values(
+        self, tensordict: TensorDictBase, *, target: bool = False
+    ) -> Tensor:
+        """The ensemble's :math:`V_i(s)` (or the targets' :math:`\\bar V_i(s)`), ``[N, *batch]``.
+
+        For diagnostics and evaluation, e.g. the value error against Monte-Carlo returns.
+        """
+        params = (
+            self.target_value_network_params if target else self.value_network_params
+        )
+        return self._ensemble(tensordict.select(*self.value_network.in_keys), params)
+
     def _ensemble(self, states: TensorDictBase, params: TensorDictParams) -> Tensor:
         value = self._vmap_value(states, params).get(self.tensor_keys.value)
         # Value heads end in a singleton feature dimension; the losses use batch shape.
