@@ -171,12 +171,10 @@ def gaussian_kl(
 ) -> tuple[Tensor, Tensor]:
     """:math:`\\mathrm{KL}(p \\| \\mathrm{ref})` of two Gaussians, split into mean and covariance.
 
-    The two parts sum to the full KL divergence. Each has shape ``batch``.
+    The two parts sum to the full KL divergence. Each has shape ``batch``: it is the KL
+    projection's own trust-region distance.
     """
-    return (
-        mean_distance("kl", loc, ref_loc, ref_scale, cov_type),
-        cov_distance("kl", scale, ref_scale, cov_type),
-    )
+    return trust_region_distance("kl", loc, scale, ref_loc, ref_scale, cov_type)
 
 
 def trust_region_distance(

@@ -20,7 +20,6 @@ __all__ = [
     "clip_fraction",
     "effective_sample_size",
     "importance_weights",
-    "one_step_target",
 ]
 
 
@@ -68,18 +67,6 @@ def effective_sample_size(weights: Tensor) -> Tensor:
     return weights.sum().square() / (weights.numel() * squares).clamp_min(
         torch.finfo(weights.dtype).tiny
     )
-
-
-def one_step_target(
-    reward: Tensor, next_value: Tensor, terminated: Tensor, gamma: float | Tensor
-) -> Tensor:
-    r"""The 1-step target :math:`r + \gamma (1 - \text{terminated}) V(s')`.
-
-    Only ``terminated`` masks the bootstrap: a time-limit truncation bootstraps (SPEC
-    §3). The loss itself goes through TorchRL's TD(0) estimator, which computes the same
-    thing; this function is the plain-tensor reference.
-    """
-    return reward + gamma * (~terminated.bool()).to(next_value.dtype) * next_value
 
 
 # A critic target maps (y, min_i V̄_i(s), ρ̄) to the regression target of every ensemble
