@@ -12,6 +12,12 @@ a markdown table)::
 Defaults are the issue's set: cheetah-run, humanoid-stand, dog-stand at action repeat 2,
 200k frames, 3 seeds of Vlearn and SAC, V-trace on dog-stand. Any further arguments after
 ``--`` are hydra overrides passed to every run (e.g. ``-- projection.mean_bound=0.1``).
+
+``vlearn-fast`` is Vlearn's ``preset=fast``; ``sac-fastnet`` is SAC with that preset's
+network section. An ablation gets its own name with ``--label``::
+
+    python benchmarks/learning.py --algos vlearn --vtrace-tasks --label vlearn-ln \\
+        --tasks dog-stand -- network.layer_norm=true
 """
 
 from __future__ import annotations
@@ -24,11 +30,31 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+FAST_PRESET = Path(__file__).resolve().parents[1] / "recipes/vlearn/preset/fast.yaml"
+
+
+def fast_network_overrides() -> list[str]:
+    """The ``network`` section of Vlearn's ``preset=fast`` as hydra overrides, so that
+    SAC can be run with the same network improvements (a fair comparison)."""
+    from omegaconf import OmegaConf
+
+    network = OmegaConf.load(FAST_PRESET).network
+    return [
+        f"network.{k}={list(v) if OmegaConf.is_list(v) else v}".replace(" ", "")
+        for k, v in network.items()
+    ]
+
+
 # algorithm label -> (recipe module, extra overrides)
 ALGORITHMS = {
     "vlearn": ("recipes.vlearn.train", []),
+    "vlearn-fast": ("recipes.vlearn.train", ["preset=fast", "algorithm=vlearn-fast"]),
     "vtrace": ("recipes.vlearn.train", ["loss.critic_loss=vtrace", "algorithm=vtrace"]),
     "sac": ("recipes.sac.train", []),
+    "sac-fastnet": (
+        "recipes.sac.train",
+        [*fast_network_overrides(), "algorithm=sac-fastnet"],
+    ),
 }
 DEFAULT_TASKS = ["cheetah-run", "humanoid-stand", "dog-stand"]
 
@@ -37,6 +63,8 @@ def run_command(
     algo: str, task: str, seed: int, run_dir: Path, args, overrides: list[str]
 ) -> list[str]:
     module, extra = ALGORITHMS[algo]
+    if args.label:  # an ablation: its own name in run directories and plots
+        extra = [*extra, f"algorithm={args.label}"]
     cmd = [
         sys.executable,
         "-m",
@@ -60,7 +88,7 @@ def run_command(
 
 def run_one(job, args, overrides) -> str:
     algo, task, seed = job
-    run_dir = args.results / f"{algo}_{task}_s{seed}"
+    run_dir = args.results / f"{args.label or algo}_{task}_s{seed}"
     if (run_dir / "DONE").exists():
         return f"skip {run_dir.name} (done)"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -95,6 +123,12 @@ def main():
         help="tasks that also get V-trace",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument(
+        "--label",
+        default=None,
+        help="name the runs (directory prefix and plot group) for an ablation; "
+        "use with one --algos entry and the overrides after --",
+    )
     parser.add_argument("--frames", type=int, default=200_000)
     parser.add_argument("--action-repeat", type=int, default=2)
     parser.add_argument("--checkpoint-every", type=int, default=20_000)
@@ -103,6 +137,9 @@ def main():
         "--jobs", type=int, default=1, help="runs at a time (each uses num_threads)"
     )
     args = parser.parse_args(argv)
+    if args.label and (len(args.algos) > 1 or args.vtrace_tasks):
+        parser.error("--label names one algorithm's runs: give one --algos entry and "
+                     "--vtrace-tasks with no tasks")
     jobs = list(itertools.product(args.algos, args.tasks, args.seeds))
     jobs += [
         ("vtrace", task, seed)

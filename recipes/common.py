@@ -69,6 +69,7 @@ from torchrl.modules import (
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from torchrl_vlearn.data import uniform_log_prob
+from torchrl_vlearn.modules import NormalizedObservation, RunningObservationNorm
 
 __all__ = [
     "Agent",
@@ -91,6 +92,7 @@ CHECKPOINT_VERSION = 1
 ENV_LIBRARIES = ("dm_control", "gymnasium", "myosuite")
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU}
 _DISTRIBUTIONS = ("tanh_normal", "normal")
+_ARCHITECTURES = ("mlp", "residual")
 _LOGGERS = ("csv", "wandb", "tensorboard", "none")
 
 
@@ -231,6 +233,13 @@ def _mlp(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequent
             f"network.activation={net_cfg.activation!r}; choose one of "
             f"{sorted(_ACTIVATIONS)}."
         )
+    architecture = net_cfg.get("architecture", "mlp")
+    if architecture == "residual":
+        return _residual_net(in_features, out_features, net_cfg)
+    if architecture != "mlp":
+        raise ValueError(
+            f"network.architecture={architecture!r}; choose one of {list(_ARCHITECTURES)}."
+        )
     layers: list[nn.Module] = []
     width = in_features
     for hidden in net_cfg.hidden_sizes:
@@ -241,6 +250,44 @@ def _mlp(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequent
         width = hidden
     layers.append(nn.Linear(width, out_features))
     return nn.Sequential(*layers)
+
+
+class ResidualBlock(nn.Module):
+    """``x + W2 act(W1 LayerNorm(x))``, ``W1`` widening by ``expansion`` (SimBa's block)."""
+
+    def __init__(self, width: int, expansion: int, activation: type[nn.Module]):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.LayerNorm(width),
+            nn.Linear(width, expansion * width),
+            activation(),
+            nn.Linear(expansion * width, width),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
+def _residual_net(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequential:
+    """SimBa-style: linear embedding, one pre-LN residual block per ``hidden_sizes``
+    entry, a final LayerNorm, a linear head. The residual path keeps the embedding's
+    scale, and the LayerNorms keep the features bounded as inputs drift."""
+    widths = set(net_cfg.hidden_sizes)
+    if len(widths) != 1:
+        raise ValueError(
+            f"network.architecture=residual needs equal widths (one residual block per "
+            f"entry), got network.hidden_sizes={list(net_cfg.hidden_sizes)}; write e.g. "
+            "[256, 256] for two blocks of width 256."
+        )
+    (width,) = widths
+    activation = _ACTIVATIONS[net_cfg.activation]
+    expansion = net_cfg.get("residual_expansion", 4)
+    return nn.Sequential(
+        nn.Linear(in_features, width),
+        *(ResidualBlock(width, expansion, activation) for _ in net_cfg.hidden_sizes),
+        nn.LayerNorm(width),
+        nn.Linear(width, out_features),
+    )
 
 
 def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticActor:
@@ -659,9 +706,21 @@ def _resolve_run_dir(
     return Path(resume_state["run_dir"])
 
 
-def _restore(agent: Agent, replay_buffer, state: dict, path) -> Counters:
+def _restore(
+    agent: Agent, replay_buffer, state: dict, path, obs_norm=None
+) -> Counters:
     """Load a checkpoint's modules, optimisers, buffer and RNG; return its counters."""
     _load_module_state("loss module", agent.loss_module, state["loss"], path)
+    if obs_norm is not None:
+        if state.get("observation_norm") is None:
+            raise CheckpointError(
+                f"{path} has no observation-normalisation statistics, but this run has "
+                "network.observation_norm=true; resume with the checkpoint's network "
+                "config (network.observation_norm=false)."
+            )
+        _load_module_state(
+            "observation norm", obs_norm, state["observation_norm"], path
+        )
     for group in agent.groups:
         _load_module_state(
             f"{group.name} optimizer",
@@ -685,6 +744,7 @@ def _checkpoint_state(
     replay_buffer,
     counters: Counters,
     logger,
+    obs_norm=None,
 ) -> dict:
     """Everything a resume needs (see :func:`_restore`)."""
     return {
@@ -694,6 +754,7 @@ def _checkpoint_state(
         "config": OmegaConf.to_container(cfg, resolve=True),
         "loss": agent.loss_module.state_dict(),
         "actor": agent.actor.state_dict(),
+        "observation_norm": None if obs_norm is None else obs_norm.state_dict(),
         "optimizers": {g.name: g.optimizer.state_dict() for g in agent.groups},
         "replay_buffer": (
             replay_buffer.state_dict() if cfg.checkpoint.replay_buffer else None
@@ -709,6 +770,29 @@ def _checkpoint_state(
         "wandb_id": getattr(getattr(logger, "experiment", None), "id", None),
         "rng": _rng_state(),
     }
+
+
+def _make_observation_norm(
+    net_cfg: DictConfig, obs_dim: int, agent: Agent, device
+) -> RunningObservationNorm | None:
+    """``network.observation_norm``: running statistics every network input is normalised
+    with (SimBa's RSNorm); the replay buffer keeps raw observations."""
+    if not net_cfg.get("observation_norm", False):
+        return None
+    return RunningObservationNorm(obs_dim).to(device)
+
+
+def _normalize_transitions(
+    sample: TensorDictBase, obs_norm: RunningObservationNorm
+) -> TensorDictBase:
+    """Normalise a sampled batch's ``observation`` and ``("next", "observation")``."""
+    for key in ("observation", ("next", "observation")):
+        sample.set(key, obs_norm(sample.get(key)))
+    return sample
+
+
+def _normalized_value_fn(value_fn, normalizing: NormalizedObservation):
+    return lambda rollout: value_fn(normalizing.normalize(rollout))
 
 
 def _episode_metrics(batch: TensorDictBase, action_repeat: int) -> dict:
@@ -767,7 +851,15 @@ def train(
     action_spec = eval_env.action_spec_unbatched
     agent = make_agent(cfg, obs_dim, action_spec)
     agent.loss_module.to(device)
+    obs_norm = _make_observation_norm(cfg.network, obs_dim, agent, device)
     eval_policy = agent.eval_policy or agent.actor
+    policy = agent.actor
+    value_fn = agent.value_fn
+    if obs_norm is not None:
+        policy = NormalizedObservation(agent.actor, obs_norm)
+        eval_policy = NormalizedObservation(eval_policy, obs_norm)
+        if value_fn is not None:
+            value_fn = _normalized_value_fn(agent.value_fn, policy)
     log_density = uniform_log_prob(action_spec)
     prioritized = cfg.replay_buffer.prioritized
     replay_buffer = make_replay_buffer(
@@ -780,7 +872,7 @@ def train(
     )
     wandb_id = None
     if resume_state:
-        counters = _restore(agent, replay_buffer, resume_state, cfg.resume)
+        counters = _restore(agent, replay_buffer, resume_state, cfg.resume, obs_norm)
         wandb_id = resume_state.get("wandb_id")
     frames, updates = counters.frames, counters.updates
     next_eval, next_ckpt = counters.next_eval, counters.next_ckpt
@@ -799,13 +891,13 @@ def train(
         value_error = {}
         with timeit("eval"):
             kwargs = {"episodes": cfg.eval.episodes, "max_steps": max_eval_steps}
-            if agent.value_fn is None:
+            if value_fn is None:
                 returns = evaluate(eval_env, eval_policy, **kwargs)
             else:
                 returns, error = evaluate_with_values(
                     eval_env,
                     eval_policy,
-                    agent.value_fn,
+                    value_fn,
                     gamma=cfg.loss.gamma,
                     **kwargs,
                 )
@@ -835,7 +927,7 @@ def train(
         with timeit("checkpoint"):
             counters = Counters(frames, updates, next_eval, next_ckpt, random_return)
             state = _checkpoint_state(
-                cfg, run_dir, agent, replay_buffer, counters, logger
+                cfg, run_dir, agent, replay_buffer, counters, logger, obs_norm
             )
             save_checkpoint(run_dir / "checkpoints" / "last.pt", state)
 
@@ -843,7 +935,7 @@ def train(
     random_frames_left = max(0, cfg.collector.init_random_frames - frames)
     collector = make_collector(
         cfg,
-        agent.actor,
+        policy,
         total_steps=(total_frames - frames) // ar,
         random_steps=random_frames_left // ar,
     )
@@ -882,7 +974,9 @@ def train(
 
         # --- extend --------------------------------------------------------------
         with timeit("extend"):
-            replay_buffer.extend(batch)
+            replay_buffer.extend(batch)  # raw observations: normalised when read
+            if obs_norm is not None:
+                obs_norm.update(batch["observation"])
 
         # --- update --------------------------------------------------------------
         metrics = {}
@@ -891,6 +985,8 @@ def train(
             for _ in range(updates_per_batch):
                 with timeit("sample"):
                     sample = replay_buffer.sample().to(device)
+                    if obs_norm is not None:
+                        sample = _normalize_transitions(sample, obs_norm)
                 with timeit("update"):
                     losses.append(update(sample))
             updates += updates_per_batch

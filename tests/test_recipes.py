@@ -326,3 +326,119 @@ class TestPlot:
         assert out.stat().st_size > 0 and out.with_suffix(".md").exists()
         assert "| cartpole-swingup | vlearn | 2000 | 4 | 21.5 [" in table
         assert "| cartpole-swingup | vlearn-vtrace | 2000 | 4 |" in table
+
+
+class TestNetworkOptions:
+    def test_residual_architecture_is_embedding_blocks_layernorm_head(self, tmp_path):
+        cfg = make_cfg(
+            "vlearn",
+            tmp_path,
+            "network.architecture=residual",
+            "network.hidden_sizes=[16,16]",
+            "network.residual_expansion=2",
+        )
+        net = common._mlp(5, 3, cfg.network)
+        blocks = [m for m in net if isinstance(m, common.ResidualBlock)]
+        assert len(blocks) == 2
+        assert isinstance(net[-2], torch.nn.LayerNorm) and net[-1].out_features == 3
+        assert blocks[0].body[1].out_features == 32  # widened by the expansion
+        # The skip path: a block whose body outputs zero is the identity.
+        torch.nn.init.zeros_(blocks[0].body[-1].weight)
+        torch.nn.init.zeros_(blocks[0].body[-1].bias)
+        x = torch.randn(4, 16)
+        torch.testing.assert_close(blocks[0](x), x)
+
+    def test_residual_architecture_rejects_unequal_widths(self, tmp_path):
+        cfg = make_cfg(
+            "vlearn",
+            tmp_path,
+            "network.architecture=residual",
+            "network.hidden_sizes=[16,32]",
+        )
+        with pytest.raises(ValueError, match=r"equal widths.*\[16, 32\]"):
+            common._mlp(5, 3, cfg.network)
+
+    def test_unknown_architecture_names_the_choices(self, tmp_path):
+        cfg = make_cfg("vlearn", tmp_path, "network.architecture=transformer")
+        with pytest.raises(ValueError, match=r"'transformer'.*'mlp', 'residual'"):
+            common._mlp(5, 3, cfg.network)
+
+    @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
+    def test_observation_norm_run_keeps_raw_data_and_checkpoints_statistics(
+        self, tmp_path, recipe
+    ):
+        cfg = make_cfg(
+            recipe,
+            tmp_path,
+            "network.observation_norm=true",
+            "network.architecture=residual",
+            "network.hidden_sizes=[32]",
+            "checkpoint.replay_buffer=true",
+        )
+        summary = RECIPES[recipe].main(cfg)
+        assert summary["updates"] == 150 and math.isfinite(summary["final_eval_return"])
+        state = torch.load(
+            tmp_path / recipe / "checkpoints" / "last.pt", weights_only=False
+        )
+        rb = common.make_replay_buffer(cfg.replay_buffer, batch_size=8, device="cpu")
+        rb.load_state_dict(state["replay_buffer"])
+        stored = rb[:200]["observation"].double()  # every transition of the run
+        stats = state["observation_norm"]
+        # The statistics are those of the raw stored observations: the buffer was
+        # never written with normalised values.
+        assert stats["count"] == 200
+        torch.testing.assert_close(stats["loc"], stored.mean(0))
+        torch.testing.assert_close(stats["var"], stored.var(0, unbiased=False))
+
+    def test_resume_without_statistics_is_refused(self, tmp_path):
+        common.train(make_cfg("vlearn", tmp_path), vlearn_train.make_agent)
+        ckpt = tmp_path / "vlearn" / "checkpoints" / "last.pt"
+        cfg = make_cfg(
+            "vlearn",
+            tmp_path,
+            "collector.total_frames=1200",
+            "network.observation_norm=true",
+            f"resume={ckpt}",
+        )
+        with pytest.raises(CheckpointError, match="network.observation_norm=false"):
+            vlearn_train.main(cfg)
+
+
+class TestPresets:
+    SPEC_KEYS = {
+        "network.architecture": "mlp",
+        "network.hidden_sizes": [256, 256],
+        "network.observation_norm": False,
+        "loss.old_policy_tau": 5.0e-3,
+        "loss.critic_loss": "wis",
+        "projection.kind": "kl",
+        "projection.mean_bound": 0.05,
+        "projection.cov_bound": 5.0e-3,
+        "optim.batch_size": 256,
+        "optim.utd_ratio": 1.0,
+    }
+
+    @staticmethod
+    def compose_preset(*overrides):
+        with initialize_config_dir(str(ROOT / "recipes" / "vlearn"), version_base="1.3"):
+            return compose("config", overrides=list(overrides))
+
+    @staticmethod
+    def get(cfg, dotted):
+        from omegaconf import OmegaConf
+
+        value = OmegaConf.select(cfg, dotted)
+        return list(value) if OmegaConf.is_list(value) else value
+
+    def test_default_is_the_paper_preset_with_spec_values(self):
+        default, paper = self.compose_preset(), self.compose_preset("preset=paper")
+        assert default == paper
+        for key, value in self.SPEC_KEYS.items():
+            assert self.get(paper, key) == value, key
+
+    def test_fast_preset_changes_the_paper_and_yields_to_overrides(self):
+        fast = self.compose_preset("preset=fast")
+        assert fast != self.compose_preset()
+        assert self.get(fast, "network.observation_norm") is True
+        override = self.compose_preset("preset=fast", "loss.old_policy_tau=0.01")
+        assert self.get(override, "loss.old_policy_tau") == 0.01

@@ -45,7 +45,10 @@ optim:
   tau: 5.0e-3         # Polyak rate of the target Q networks; not eps = 1 - tau
 
 network:
-  hidden_sizes: [256, 256]   # MLP widths of actor and critics
+  architecture: mlp          # mlp | residual (SimBa: embedding, pre-LN residual blocks, final LN)
+  hidden_sizes: [256, 256]   # MLP widths of actor and critics; residual: one block per entry
+  residual_expansion: 4      # residual blocks widen to this many times their width inside
+  observation_norm: false    # normalise network inputs with running statistics (SimBa's RSNorm)
   activation: relu           # relu | tanh | elu | silu
   layer_norm: false          # LayerNorm after each hidden linear layer
   distribution: tanh_normal  # tanh_normal (squashed into the action box) | normal

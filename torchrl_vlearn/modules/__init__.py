@@ -1,4 +1,5 @@
-"""TensorDict modules of torchrl_vlearn: the TRPL trust-region projections (SPEC §5)."""
+"""TensorDict modules of torchrl_vlearn: the TRPL trust-region projections (SPEC §5) and
+running observation normalisation."""
 
 from __future__ import annotations
 
@@ -7,6 +8,10 @@ from torchrl_vlearn.modules._projection_math import (
     gaussian_kl,
     project as trpl_project,
     trust_region_distance,
+)
+from torchrl_vlearn.modules.observation_norm import (
+    NormalizedObservation,
+    RunningObservationNorm,
 )
 from torchrl_vlearn.modules.trpl import (
     EntropyControl,
@@ -17,6 +22,8 @@ from torchrl_vlearn.modules.trpl import (
 __all__ = [
     "EntropyControl",
     "GaussianProjection",
+    "NormalizedObservation",
+    "RunningObservationNorm",
     "TRPLProjection",
     "gaussian_entropy",
     "gaussian_kl",
