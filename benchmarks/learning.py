@@ -138,8 +138,10 @@ def main():
     )
     args = parser.parse_args(argv)
     if args.label and (len(args.algos) > 1 or args.vtrace_tasks):
-        parser.error("--label names one algorithm's runs: give one --algos entry and "
-                     "--vtrace-tasks with no tasks")
+        parser.error(
+            "--label names one algorithm's runs: give one --algos entry and "
+            "--vtrace-tasks with no tasks"
+        )
     jobs = list(itertools.product(args.algos, args.tasks, args.seeds))
     jobs += [
         ("vtrace", task, seed)

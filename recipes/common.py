@@ -268,7 +268,9 @@ class ResidualBlock(nn.Module):
         return x + self.body(x)
 
 
-def _residual_net(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequential:
+def _residual_net(
+    in_features: int, out_features: int, net_cfg: DictConfig
+) -> nn.Sequential:
     """SimBa-style: linear embedding, one pre-LN residual block per ``hidden_sizes``
     entry, a final LayerNorm, a linear head. The residual path keeps the embedding's
     scale, and the LayerNorms keep the features bounded as inputs drift."""
@@ -706,9 +708,7 @@ def _resolve_run_dir(
     return Path(resume_state["run_dir"])
 
 
-def _restore(
-    agent: Agent, replay_buffer, state: dict, path, obs_norm=None
-) -> Counters:
+def _restore(agent: Agent, replay_buffer, state: dict, path, obs_norm=None) -> Counters:
     """Load a checkpoint's modules, optimisers, buffer and RNG; return its counters."""
     _load_module_state("loss module", agent.loss_module, state["loss"], path)
     if obs_norm is not None:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,3 +103,53 @@ class TestBenchmarkScripts:
             text=True,
         )
         assert "skip vlearn_cartpole-swingup_s0 (done)" in out.stdout
+
+
+def test_diagnostics_plot_reads_the_logged_scalars(tmp_path):
+    """The diagnostics grid from a tiny Vlearn run: every panel found, SNR = |mean|/std."""
+    from recipes.vlearn import train as vlearn_train
+    from tests.test_recipes import make_cfg
+    from torchrl_vlearn import diagnostics
+
+    summary = vlearn_train.main(make_cfg("vlearn", tmp_path))
+    run_dir = Path(summary["run_dir"])
+    found = diagnostics.read_diagnostics(run_dir)
+    assert set(found) == set(diagnostics.PANELS)
+    frames, snr = found["advantage SNR: abs(mean) / std"]
+    _, mean = diagnostics._read(run_dir, "train/advantage_mean")
+    _, std = diagnostics._read(run_dir, "train/advantage_std")
+    np.testing.assert_allclose(snr, np.abs(mean) / std)
+    out = tmp_path / "diag.png"
+    text = diagnostics.main([str(run_dir), "--out", str(out)])
+    assert out.stat().st_size > 0 and "ESS / batch" in text
+
+
+def test_learning_driver_labels_ablations_and_shares_the_fast_network_with_sac(
+    tmp_path,
+):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import learning
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    import yaml
+
+    fast = yaml.safe_load((ROOT / "recipes/vlearn/preset/fast.yaml").read_text())
+    sac_overrides = dict(
+        o.split("=", 1) for o in learning.ALGORITHMS["sac-fastnet"][1] if "=" in o
+    )
+    for key, value in fast["network"].items():
+        assert yaml.safe_load(sac_overrides[f"network.{key}"]) == value, key
+
+    args = learning.argparse.Namespace(
+        label="vlearn-ln",
+        action_repeat=2,
+        frames=1000,
+        checkpoint_every=500,
+        warmup_transitions=10,
+        results=tmp_path,
+    )
+    cmd = learning.run_command(
+        "vlearn", "dog-stand", 3, tmp_path / "x", args, ["network.layer_norm=true"]
+    )
+    assert cmd[-2:] == ["algorithm=vlearn-ln", "network.layer_norm=true"]

@@ -43,7 +43,9 @@ def test_normalised_batch_has_zero_mean_unit_variance_and_keeps_dtype():
     y = norm(x)
     assert y.dtype == torch.float32
     torch.testing.assert_close(y.mean(0), torch.zeros(4), atol=1e-5, rtol=0)
-    torch.testing.assert_close(y.std(0, unbiased=False), torch.ones(4), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        y.std(0, unbiased=False), torch.ones(4), atol=1e-4, rtol=0
+    )
 
 
 def test_constant_feature_maps_to_zero_not_nan():

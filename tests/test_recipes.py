@@ -420,7 +420,9 @@ class TestPresets:
 
     @staticmethod
     def compose_preset(*overrides):
-        with initialize_config_dir(str(ROOT / "recipes" / "vlearn"), version_base="1.3"):
+        with initialize_config_dir(
+            str(ROOT / "recipes" / "vlearn"), version_base="1.3"
+        ):
             return compose("config", overrides=list(overrides))
 
     @staticmethod

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-__all__ = ["bootstrap_ci", "iqm", "load_runs", "main"]
+__all__ = ["bootstrap_ci", "find_runs", "iqm", "load_runs", "main", "method_label"]
 
 
 def iqm(scores: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -92,8 +92,8 @@ def _label(cfg: dict) -> str:
     return cfg["algorithm"]
 
 
-def load_runs(paths: list[str]) -> dict[tuple[str, str], list[dict]]:
-    """``{(task, method): [{"frames", "returns", "seed", "action_repeat"}, ...]}``."""
+def find_runs(paths: list[str]) -> list[tuple[Path, dict]]:
+    """``(run_dir, config)`` of every run directory (one with ``eval.csv``) in ``paths``."""
     run_dirs = []
     for path in map(Path, paths):
         if (path / "eval.csv").exists():
@@ -104,9 +104,21 @@ def load_runs(paths: list[str]) -> dict[tuple[str, str], list[dict]]:
         raise FileNotFoundError(
             f"No eval.csv under {paths}: pass recipe run directories."
         )
+    return [
+        (run_dir, yaml.safe_load((run_dir / "config.yaml").read_text()))
+        for run_dir in run_dirs
+    ]
+
+
+def method_label(cfg: dict) -> str:
+    """The method a run belongs to: ``algorithm``, plus Vlearn's critic variant."""
+    return _label(cfg)
+
+
+def load_runs(paths: list[str]) -> dict[tuple[str, str], list[dict]]:
+    """``{(task, method): [{"frames", "returns", "seed", "action_repeat"}, ...]}``."""
     groups = defaultdict(list)
-    for run_dir in run_dirs:
-        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    for run_dir, cfg in find_runs(paths):
         with open(run_dir / "eval.csv") as f:
             rows = list(csv.DictReader(f))
         # A resumed run may repeat evaluations after its checkpoint: keep the last one.

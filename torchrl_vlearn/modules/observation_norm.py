@@ -88,7 +88,9 @@ class RunningObservationNorm(nn.Module):
         delta = batch_loc - self.loc
         first = self.count == 0
         merged_m2 = (
-            self.var * self.count + batch_var * n + delta.square() * self.count * n / total
+            self.var * self.count
+            + batch_var * n
+            + delta.square() * self.count * n / total
         )
         self.loc.copy_(torch.where(first, batch_loc, self.loc + delta * n / total))
         self.var.copy_(torch.where(first, batch_var, merged_m2 / total))
