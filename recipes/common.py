@@ -728,6 +728,8 @@ def _restore(agent: Agent, replay_buffer, state: dict, path, obs_norm=None) -> C
             state["optimizers"][group.name],
             path,
         )
+    if state.get("target_updater") is not None:
+        agent.target_updater.load_state_dict(state["target_updater"])
     if state.get("replay_buffer") is not None:
         replay_buffer.load_state_dict(state["replay_buffer"])
     _set_rng_state(state["rng"])
@@ -756,6 +758,7 @@ def _checkpoint_state(
         "actor": agent.actor.state_dict(),
         "observation_norm": None if obs_norm is None else obs_norm.state_dict(),
         "optimizers": {g.name: g.optimizer.state_dict() for g in agent.groups},
+        "target_updater": agent.target_updater.state_dict(),
         "replay_buffer": (
             replay_buffer.state_dict() if cfg.checkpoint.replay_buffer else None
         ),

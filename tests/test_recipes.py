@@ -444,3 +444,52 @@ class TestPresets:
         assert self.get(fast, "network.observation_norm") is True
         override = self.compose_preset("preset=fast", "loss.old_policy_tau=0.01")
         assert self.get(override, "loss.old_policy_tau") == 0.01
+
+
+class TestOldPolicyUpdater:
+    @staticmethod
+    def make(tmp_path, *overrides):
+        from torchrl.data import Bounded
+
+        cfg = make_cfg("vlearn", tmp_path, *overrides)
+        spec = Bounded(-1.0, 1.0, shape=(2,))
+        agent = vlearn_train.make_agent(cfg, 3, spec)
+        return agent.loss_module, agent.target_updater
+
+    @staticmethod
+    def perturb(loss):
+        with torch.no_grad():
+            loss.actor_network_params.data.apply_(lambda p: p.add_(1.0))
+
+    def test_hard_copy_every_k_updates_and_not_between(self, tmp_path):
+        loss, updater = self.make(tmp_path, "loss.old_policy_hard_copy_every=3")
+        old, current = loss.target_actor_network_params, loss.actor_network_params
+        for step in range(1, 7):
+            self.perturb(loss)
+            updater.step()
+            same = all(
+                torch.equal(a, b)
+                for a, b in zip(old.values(True, True), current.values(True, True))
+            )
+            assert same == (step % 3 == 0), step
+
+    def test_hard_copy_phase_survives_the_state_dict(self, tmp_path):
+        loss, updater = self.make(tmp_path, "loss.old_policy_hard_copy_every=3")
+        updater.step()
+        updater.step()
+        _, resumed = self.make(tmp_path, "loss.old_policy_hard_copy_every=3")
+        resumed.load_state_dict(updater.state_dict())
+        assert resumed.updates == 2
+
+    def test_polyak_old_policy_moves_by_tau_pi(self, tmp_path):
+        loss, updater = self.make(tmp_path, "loss.old_policy_tau=0.25")
+        self.perturb(loss)  # the old policy starts as a copy: make them differ
+        before = loss.target_actor_network_params.data.clone()
+        current = loss.actor_network_params.data.clone()
+        updater.step()
+        expected = before.apply(lambda o, c: o + 0.25 * (c - o), current)
+        for a, b in zip(
+            loss.target_actor_network_params.values(True, True),
+            expected.values(True, True),
+        ):
+            torch.testing.assert_close(a.data, b)

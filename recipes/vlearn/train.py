@@ -56,6 +56,14 @@ class TargetUpdater(SoftUpdate):
         elif self.updates % self.hard_copy_every == 0:
             old.copy_(current)
 
+    def state_dict(self) -> dict:
+        # the hard-copy phase survives a resume: copies keep their every-K rhythm
+        return {**super().state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state_dict) -> None:
+        super().load_state_dict(state_dict)
+        self.updates = state_dict.get("updates", self.updates)
+
 
 class ProjectedMeanPolicy(TensorDictModuleBase):
     """Deterministic evaluation policy: the mode of the projected policy (SPEC §4).
