@@ -329,6 +329,20 @@ class TestGaussianProjectionOptimality:
             cov_d = pm.cov_distance("kl", new_scale, old, "diag")
             assert torch.all((cov_d - bound).abs() <= 1e-4 * bound)
 
+    @pytest.mark.parametrize("ratio", [1e-5, 1e5], ids=["shrink", "grow"])
+    def test_solver_converges_with_one_extreme_dimension_among_near_ones(self, ratio):
+        """The warm start is exact for ratios near 1; one far dimension is its worst case."""
+        g = torch.Generator().manual_seed(1)
+        old = torch.ones(500, 38, dtype=torch.float64)
+        scale = torch.exp(0.01 * torch.randn(500, 38, dtype=torch.float64, generator=g))
+        scale[:, 0] = ratio
+        for bound in (1e-4, 5e-3, 1e-1, 1.0):
+            _, new_scale = GaussianProjection("kl", 1.0, bound)(
+                torch.zeros(500, 38), scale, torch.zeros(500, 38), old
+            )
+            cov_d = pm.cov_distance("kl", new_scale, old, "diag")
+            assert torch.all((cov_d - bound).abs() <= 1e-4 * bound), bound
+
 
 class TestGaussianProjectionGradients:
     @pytest.mark.parametrize("active", [True, False], ids=["active", "inactive"])

@@ -276,19 +276,24 @@ def _kl_cov_of_eta(eigs: Tensor, eta: Tensor) -> tuple[Tensor, Tensor]:
     return kl, dkl
 
 
-def _solve_kl_multiplier(eigs: Tensor, bound: Tensor, iters: int) -> Tensor:
-    """Root :math:`\\eta^* \\ge 0` of ``KL_cov(eta) = bound`` by a fixed number of Newton steps.
+def _solve_kl_multiplier(
+    eigs: Tensor, bound: Tensor, iters: int, kl_at_zero: Tensor
+) -> Tensor:
+    """Root :math:`\eta^* \ge 0` of ``KL_cov(eta) = bound`` by a fixed number of Newton steps.
 
-    Newton runs on :math:`\\phi(\\eta) = \\mathrm{KL}(\\eta)^{-1/2}`, which rises from
-    :math:`d^{-1/2}` at :math:`\\eta = 0` and becomes linear for large :math:`\\eta`
-    (KL ~ C / eta^2), so the iteration started at 0 converges fast over scale ratios of
-    1e-5..1e5 (15 steps reach float64 precision). A fixed count keeps shapes and control
-    flow static: no host sync, compilable, CUDA-graph safe.
+    Newton runs on :math:`\phi(\eta) = \mathrm{KL}(\eta)^{-1/2}`, which becomes linear for
+    large :math:`\eta` (KL ~ C / eta^2). It starts at
+    :math:`\eta_0 = \max(0, \sqrt{\mathrm{KL}(0) / \epsilon} - 1)`, the exact root when the
+    whitened eigenvalues are near 1 (then every :math:`s_i - 1` shrinks as
+    :math:`1 / (\eta + 1)`, so KL as :math:`1 / (\eta + 1)^2`): the typical small update is
+    solved in one or two steps, and 10 steps reach float64 precision over variance ratios
+    of 1e-10..1e10 and bounds up to 1 (measured; cold starts at 0 needed 15). A fixed count
+    keeps shapes and control flow static: no host sync, compilable, CUDA-graph safe.
     """
     # With S = sum(x - log1p(x)) = 2 KL and Q = sum(x^2), the Newton step on phi is
     #     eta += (t - phi) / phi' = 2 (eta + 1) S (t sqrt(S / 2) - 1) / Q,   t = bound^-1/2,
     # written out to keep the op count per iteration small (this loop dominates the cost).
-    eta = torch.zeros(eigs.shape[:-1], dtype=eigs.dtype, device=eigs.device)
+    eta = ((kl_at_zero / bound).sqrt() - 1.0).clamp_min(0.0)
     eigs_m1 = eigs - 1.0
     half_target = (0.5 / bound).sqrt()
     tiny = torch.finfo(eigs.dtype).tiny
@@ -321,7 +326,7 @@ def _kl_rebuild(scale: Tensor, old_scale: Tensor, eta: Tensor, cov_type: str) ->
 
 
 def kl_cov_multiplier(
-    scale: Tensor, old_scale: Tensor, bound: Tensor, cov_type: str, iters: int = 15
+    scale: Tensor, old_scale: Tensor, bound: Tensor, cov_type: str, iters: int = 10
 ) -> tuple[Tensor, Tensor]:
     """Differentiable Lagrange multiplier :math:`\\eta` of the KL covariance projection.
 
@@ -344,7 +349,7 @@ def kl_cov_multiplier(
             eigs, torch.zeros(eigs.shape[:-1], dtype=eigs.dtype, device=eigs.device)
         )
         active = dist > bound64
-        eta_star = _solve_kl_multiplier(eigs, bound64.expand_as(dist), iters)
+        eta_star = _solve_kl_multiplier(eigs, bound64.expand_as(dist), iters, dist)
         eta_star = torch.where(active, eta_star, torch.zeros_like(eta_star))
         _, slope = _kl_cov_of_eta(eigs, eta_star)
         slope = torch.where(active & (slope < 0), slope, -torch.ones_like(slope))
@@ -373,7 +378,7 @@ def project(
     mean_bound: Tensor | float,
     cov_bound: Tensor | float,
     cov_type: str = "diag",
-    kl_iters: int = 15,
+    kl_iters: int = 10,
 ) -> tuple[Tensor, Tensor]:
     """Project :math:`(\\mu, \\Sigma)` onto the trust region around :math:`(\\mu_o, \\Sigma_o)`.
 

@@ -133,7 +133,7 @@ class GaussianProjection(nn.Module):
         entropy_control (EntropyControl, optional): entropy bound applied after the
             projection. Defaults to ``None`` (off).
         kl_iters (int, optional): Newton/bisection steps of the KL multiplier solve.
-            Defaults to ``15``.
+            Defaults to ``10``.
 
     Examples:
         >>> import torch
@@ -155,7 +155,7 @@ class GaussianProjection(nn.Module):
         *,
         cov_type: str = "diag",
         entropy_control: EntropyControl | None = None,
-        kl_iters: int = 15,
+        kl_iters: int = 10,
     ):
         super().__init__()
         if kind not in pm.KINDS:
@@ -172,7 +172,7 @@ class GaussianProjection(nn.Module):
             )
         if not isinstance(kl_iters, int) or kl_iters < 1:
             raise ValueError(
-                f"kl_iters={kl_iters!r}; expected a positive int (e.g. 15)."
+                f"kl_iters={kl_iters!r}; expected a positive int (e.g. 10)."
             )
         self.kind = kind
         self.cov_type = cov_type
@@ -292,7 +292,7 @@ class TRPLProjection(TensorDictModuleBase):
         out_keys (list of NestedKey, optional): projected loc and scale. Defaults to
             ``["proj_loc", "proj_scale"]`` (diag) or ``["proj_loc", "proj_scale_tril"]`` (full).
         entropy_control (EntropyControl, optional): Defaults to ``None`` (off).
-        kl_iters (int, optional): Newton/bisection steps of the KL solve. Defaults to ``15``.
+        kl_iters (int, optional): Newton/bisection steps of the KL solve. Defaults to ``10``.
 
     Examples:
         >>> import torch
@@ -317,7 +317,7 @@ class TRPLProjection(TensorDictModuleBase):
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
         entropy_control: EntropyControl | None = None,
-        kl_iters: int = 15,
+        kl_iters: int = 10,
     ):
         super().__init__()
         self.projection = GaussianProjection(
