@@ -19,15 +19,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import shlex
-import sys
-import textwrap
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from torchrl_vlearn.plot import find_runs, method_label
+from torchrl_vlearn.plot import find_runs, method_label, save_figure
 
 __all__ = ["PANELS", "main", "read_diagnostics"]
 
@@ -138,15 +135,8 @@ def main(argv: list[str] | None = None) -> str:
     for ax in axes.flat[len(PANELS) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    command = "python -m torchrl_vlearn.diagnostics " + " ".join(
-        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
-    )
-    fig.suptitle("\n".join(textwrap.wrap(command, 120)), fontsize=7)
-    fig.tight_layout()
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    command = save_figure(fig, out, "torchrl_vlearn.diagnostics", argv, width=120)
     text = f"Made by `{command}`.\n\n" + "\n".join(table) + "\n"
     out.with_suffix(".md").write_text(text)
     print(text)

@@ -161,6 +161,24 @@ def _table(groups, reps: int, seed: int) -> str:
     return "\n".join(lines)
 
 
+def save_figure(
+    fig, out: Path, module: str, argv: list[str] | None, *, width: int, dpi: int = 120
+) -> str:
+    """Title ``fig`` with the command that made it, save it to ``out``; return the command."""
+    import matplotlib.pyplot as plt
+
+    command = f"python -m {module} " + " ".join(
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
+    )
+    # Wrapped: a command naming several run directories is wider than the figure.
+    fig.suptitle("\n".join(textwrap.wrap(command, width)), fontsize=7)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return command
+
+
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(
         prog="python -m torchrl_vlearn.plot", description=__doc__.split("\n")[0]
@@ -201,16 +219,8 @@ def main(argv: list[str] | None = None) -> str:
         )
         ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
         ax.legend()
-    command = "python -m torchrl_vlearn.plot " + " ".join(
-        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
-    )
-    # Wrapped: a command naming several run directories is wider than the figure.
-    fig.suptitle("\n".join(textwrap.wrap(command, 85)), fontsize=7)
-    fig.tight_layout()
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
+    command = save_figure(fig, out, "torchrl_vlearn.plot", argv, width=85)
 
     table = f"Made by `{command}`.\n\n{_table(groups, args.reps, args.seed)}\n"
     table_path = Path(args.table) if args.table else out.with_suffix(".md")
