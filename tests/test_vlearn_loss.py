@@ -158,6 +158,36 @@ class TestVLearnLoss:
         torch.testing.assert_close(out["importance_weight_mean"], rho.mean().detach())
         assert out["clip_fraction"].item() == 0.25
 
+    def test_vlearn_loss_mean_ensemble_reduction_in_target_and_advantage(
+        self, tiny_actor, tiny_critic
+    ):
+        loss = make_loss(
+            tiny_actor, tiny_critic, ensemble_reduction="mean", ratio_clip=1.5
+        )
+        perturb_(loss.target_value_network_params, 0.3, seed=3)
+        batch = hand_batch(tiny_actor)
+        out = loss(batch)
+
+        obs, next_obs = batch["observation"], batch["next", "observation"]
+        loc, scale = linear_gaussian(loss.actor_network_params, obs)
+        log_ratio = (
+            normal_log_prob(loc, scale, batch["action"]) - batch["action_log_prob"]
+        )
+        rho = torch.minimum(log_ratio.exp(), torch.tensor(1.5))
+        reward = batch["next", "reward"].squeeze(-1)
+        alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
+        values = linear_values(loss.value_network_params, obs)
+        next_target = linear_values(loss.target_value_network_params, next_obs)
+        y = reward + GAMMA * alive * next_target.mean(0)
+        expected_critic = (rho * (values - y) ** 2).mean(-1).sum()
+        next_values = linear_values(loss.value_network_params, next_obs)
+        advantage = reward + GAMMA * alive * next_values.mean(0) - values.mean(0)
+        torch.testing.assert_close(out["loss_critic"], expected_critic.detach())
+        torch.testing.assert_close(out["advantage_mean"], advantage.mean().detach())
+        torch.testing.assert_close(
+            out["loss_actor"], -(rho * advantage).mean().detach()
+        )
+
     @pytest.mark.parametrize("with_projection", [False, True])
     def test_vlearn_loss_actor_matches_hand_computation(
         self, tiny_actor, tiny_critic, with_projection
@@ -549,6 +579,10 @@ class TestVLearnLossInputs:
             ({"loss_function": "huber"}, "loss_function='huber'"),
             ({"reduction": "max"}, "reduction='max'"),
             ({"num_value_nets": 0}, "num_value_nets=0"),
+            (
+                {"ensemble_reduction": "max"},
+                r"ensemble_reduction='max'; choose one of \['min', 'mean'\]",
+            ),
         ],
         ids=[
             "critic_loss",
@@ -556,6 +590,7 @@ class TestVLearnLossInputs:
             "loss_function",
             "reduction",
             "num_value_nets",
+            "ensemble_reduction",
         ],
     )
     def test_vlearn_loss_rejects_bad_options(

@@ -109,6 +109,7 @@ def make_loss_module(cfg: DictConfig, actor, value) -> tuple[VLearnLoss, TargetU
         ratio_clip=lc.ratio_clip,
         trust_region_coef=lc.trust_region_coef,
         advantage_normalization=lc.advantage_normalization,
+        ensemble_reduction=lc.ensemble_reduction,
         entropy_coef=lc.entropy_coef,
     )
     loss.make_value_estimator(gamma=lc.gamma)

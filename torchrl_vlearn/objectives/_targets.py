@@ -104,3 +104,15 @@ _TARGETS: dict[str, CriticTarget] = {
     "vtrace": _vtrace_target,
     "none": _plain_target,
 }
+
+
+def _ensemble_min(values: Tensor) -> Tensor:
+    return values.min(0).values
+
+
+def _ensemble_mean(values: Tensor) -> Tensor:
+    return values.mean(0)
+
+
+# How the critic ensemble ([N, *batch]) combines into one value for targets and advantage.
+_ENSEMBLE_REDUCTIONS = {"min": _ensemble_min, "mean": _ensemble_mean}

@@ -19,6 +19,7 @@ from torchrl.objectives.utils import (
 
 from torchrl_vlearn.objectives._checks import _as_tuple, _check_options, _gaussian_of
 from torchrl_vlearn.objectives._targets import (
+    _ENSEMBLE_REDUCTIONS,
     _NEEDS_TARGET_VALUE,
     _TARGETS,
     clip_fraction,
@@ -112,6 +113,12 @@ class VLearnLoss(LossModule):
         trust_region_coef (float, optional): :math:`\alpha_{TR}`. Defaults to ``1.0``.
         advantage_normalization (bool, optional): standardise :math:`\hat A` over the
             batch. Defaults to ``False``.
+        ensemble_reduction (str, optional): how the critic ensemble's values combine in
+            the targets and the advantage: ``"min"`` (SPEC §3, pessimistic) or
+            ``"mean"``. With small rewards and :math:`\gamma` near 1, the min's downward
+            bias compounds through bootstrapping (a fixed point near
+            :math:`-\gamma\delta/(1-\gamma)` for a twin spread :math:`\delta`); the mean
+            has no such bias. Defaults to ``"min"``.
         entropy_coef (float, optional): weight of the bonus ``loss_entropy`` :math:`=
             -c\,H(\tilde\pi)`; the entry exists only if positive. Defaults to ``0.0``.
         loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"`` for the
@@ -251,6 +258,7 @@ class VLearnLoss(LossModule):
         ratio_clip: float = 1.0,
         trust_region_coef: float = 1.0,
         advantage_normalization: bool = False,
+        ensemble_reduction: str = "min",
         entropy_coef: float = 0.0,
         loss_function: str = "l2",
         reduction: str = "mean",
@@ -271,6 +279,11 @@ class VLearnLoss(LossModule):
                 f"The projection has cov_type={projection.cov_type!r} but the actor's "
                 f"{dist_class.__name__} has a {'full' if full else 'diagonal'} "
                 f"covariance; build it with cov_type={'full' if full else 'diag'!r}."
+            )
+        if ensemble_reduction not in _ENSEMBLE_REDUCTIONS:
+            raise ValueError(
+                f"ensemble_reduction={ensemble_reduction!r}; choose one of "
+                f"{list(_ENSEMBLE_REDUCTIONS)} (SPEC §3 uses 'min')."
             )
         super().__init__()
         self.convert_to_functional(
@@ -293,6 +306,8 @@ class VLearnLoss(LossModule):
         self.register_coeff_buffer("entropy_coef", float(entropy_coef))
         self._use_entropy = entropy_coef > 0
         self.advantage_normalization = advantage_normalization
+        self.ensemble_reduction = ensemble_reduction
+        self._combine = _ENSEMBLE_REDUCTIONS[ensemble_reduction]
         self.loss_function = loss_function
         self.reduction = reduction
         self.deactivate_vmap = deactivate_vmap
@@ -511,10 +526,10 @@ class VLearnLoss(LossModule):
         values = self.value_predictions(tensordict) if values is None else values
         with torch.no_grad():
             weight = self._weights(tensordict, policy)
-            y = self._bootstrap(tensordict, values["target_next_value"].min(0).values)
+            y = self._bootstrap(tensordict, self._combine(values["target_next_value"]))
             target_value = values.get("target_value")
             if target_value is not None:
-                target_value = target_value.min(0).values
+                target_value = self._combine(target_value)
             target, scale = self._critic_target(y, target_value, weight)
         value = values["value"]
         error = distance_loss(value, target.expand_as(value), self.loss_function)
@@ -545,9 +560,9 @@ class VLearnLoss(LossModule):
         policy = self.policy_params(tensordict) if policy is None else policy
         values = self.value_predictions(tensordict) if values is None else values
         with torch.no_grad():
-            next_value = values["next_value"].min(0).values
+            next_value = self._combine(values["next_value"])
             advantage = self._bootstrap(tensordict, next_value)
-            advantage = advantage - values["value"].detach().min(0).values
+            advantage = advantage - self._combine(values["value"].detach())
             used = advantage
             if self.advantage_normalization:
                 used = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)

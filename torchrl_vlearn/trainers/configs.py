@@ -107,6 +107,7 @@ class VLearnLossConfig(LossConfig):
     ratio_clip: float = 1.0  # epsilon_rho
     trust_region_coef: float = 1.0  # alpha_TR
     advantage_normalization: bool = False
+    ensemble_reduction: str = "min"  # "min" (SPEC §3) or "mean"
     entropy_coef: float = 0.0
     loss_function: str = "l2"
     reduction: str = "mean"

@@ -19,6 +19,7 @@ optim:
 loss:
   critic_loss: wis
   num_value_nets: 2
+  ensemble_reduction: min
   ratio_clip: 1.0
   trust_region_coef: 1.0
   advantage_normalization: false
