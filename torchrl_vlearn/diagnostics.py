@@ -9,8 +9,9 @@ Reads the CSV scalars of recipe run directories (``logger.backend=csv``): the im
 weights (mean, effective sample size as a fraction of the batch, fraction clipped at
 ``ratio_clip``), the trust region (fraction of states where the mean / covariance bound
 binds, ``KL(projected, old)``), the advantage's signal-to-noise ratio over the batch
-(``|mean| / std``), the policy's entropy and the critic's error against Monte-Carlo
-returns on evaluation episodes. Per method: the mean over seeds (line) and the range
+(``|mean| / std``), the policy's entropy, and the critic: its error against Monte-Carlo
+returns on evaluation episodes, its mean value and the ensemble's spread (what a min over
+the ensemble subtracts at every bootstrap). Per method: the mean over seeds (line) and the range
 (band), smoothed over a few logging steps. A markdown table of each panel's value at
 the start of learning and at the end goes next to the figure.
 """
@@ -39,6 +40,8 @@ PANELS = {
     "advantage SNR: abs(mean) / std": ("train/advantage_mean", "train/advantage_std"),
     "policy entropy": ("train/entropy",),
     "value error (V - MC return)": ("eval/value_error",),
+    "value mean V(s)": ("train/value_mean",),
+    "ensemble spread max V - min V": ("train/value_spread",),
 }
 
 

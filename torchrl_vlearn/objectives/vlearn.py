@@ -41,6 +41,7 @@ _DIAGNOSTICS = (
     "mean_bound_active",
     "cov_bound_active",
     "value_mean",
+    "value_spread",
     "value_target_mean",
     "advantage_mean",
     "advantage_std",
@@ -671,6 +672,12 @@ class VLearnLoss(LossModule):
             out["cov_bound_active"] = (cov_d > projection.cov_bound).float().mean()
         return out | {
             "value_mean": values["value"].mean(),
+            # ensemble disagreement: what a min over the ensemble subtracts, per step
+            "value_spread": (
+                values["value"].max(0).values - values["value"].min(0).values
+            )
+            .detach()
+            .mean(),
             "value_target_mean": critic_meta["value_target"].mean(),
             "advantage_mean": advantage.mean(),
             "advantage_std": advantage.std(),
