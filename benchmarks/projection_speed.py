@@ -133,7 +133,7 @@ def main():
     ]
     for row in rows:
         cells = [f"{row['actor'] * 1e3:.2f}"] + [
-            f"{row[n] * 1e3:.2f} ({row[n] / row['actor']:.2f}×)" for n in names[1:]
+            f"{row[n] * 1e3:.2f} ({row[n] / row['actor']:.3g}×)" for n in names[1:]
         ]
         lines.append(f"| {row['k']} | {row['mode']} | " + " | ".join(cells) + " |")
     emit_table(lines, args.out)

@@ -41,9 +41,9 @@ class RunningObservationNorm(nn.Module):
     Examples:
         >>> norm = RunningObservationNorm(3)
         >>> norm.update(torch.tensor([[0.0, 10.0, 1.0], [2.0, 30.0, 1.0]]))
-        >>> norm.loc
-        tensor([ 1., 20.,  1.])
-        >>> norm(torch.tensor([[2.0, 30.0, 1.0]]))
+        >>> norm.loc  # float64 statistics
+        tensor([ 1., 20.,  1.], dtype=torch.float64)
+        >>> norm(torch.tensor([[2.0, 30.0, 1.0]])).round(decimals=4)  # eps in the scale
         tensor([[1., 1., 0.]])
     """
 
@@ -127,7 +127,7 @@ class NormalizedObservation(TensorDictModuleBase):
         >>> td = NormalizedObservation(double, norm)(
         ...     TensorDict(observation=torch.tensor([[2.0, 4.0]]), batch_size=[1])
         ... )
-        >>> td["out"], td["observation"]
+        >>> td["out"].round(decimals=4), td["observation"]
         (tensor([[2., 2.]]), tensor([[2., 4.]]))
     """
 
