@@ -321,6 +321,9 @@ class TestPlot:
                     f"{f},{f / 100 + offset + seed}" for f in (0, 1000, 2000)
                 ]
                 (run / "eval.csv").write_text("\n".join(rows) + "\n")
+                # the csv logger's time spent evaluating: not a run directory
+                (run / "scalars" / "time").mkdir(parents=True)
+                (run / "scalars" / "time" / "eval.csv").write_text("1000,0.5\n")
         out = tmp_path / "fig" / "curves.png"
         table = plot.main([str(tmp_path), "--out", str(out), "--reps", "100"])
         assert out.stat().st_size > 0 and out.with_suffix(".md").exists()

@@ -99,7 +99,15 @@ def find_runs(paths: list[str]) -> list[tuple[Path, dict]]:
         if (path / "eval.csv").exists():
             run_dirs.append(path)
         else:
-            run_dirs.extend(sorted(p.parent for p in path.rglob("eval.csv")))
+            # a run directory holds config.yaml next to eval.csv (the csv logger's
+            # scalars/time/eval.csv, the time spent evaluating, is not one)
+            run_dirs.extend(
+                sorted(
+                    p.parent
+                    for p in path.rglob("eval.csv")
+                    if (p.parent / "config.yaml").exists()
+                )
+            )
     if not run_dirs:
         raise FileNotFoundError(
             f"No eval.csv under {paths}: pass recipe run directories."
