@@ -711,16 +711,17 @@ def _resolve_run_dir(
 def _restore(agent: Agent, replay_buffer, state: dict, path, obs_norm=None) -> Counters:
     """Load a checkpoint's modules, optimisers, buffer and RNG; return its counters."""
     _load_module_state("loss module", agent.loss_module, state["loss"], path)
-    if obs_norm is not None:
-        if state.get("observation_norm") is None:
-            raise CheckpointError(
-                f"{path} has no observation-normalisation statistics, but this run has "
-                "network.observation_norm=true; resume with the checkpoint's network "
-                "config (network.observation_norm=false)."
-            )
-        _load_module_state(
-            "observation norm", obs_norm, state["observation_norm"], path
+    saved_norm = state.get("observation_norm")
+    if (obs_norm is None) != (saved_norm is None):
+        # the networks were trained on normalised inputs, or on raw ones: never mix
+        saved = "true" if saved_norm is not None else "false"
+        raise CheckpointError(
+            f"{path} was trained with network.observation_norm={saved}, this run has "
+            f"network.observation_norm={'true' if obs_norm is not None else 'false'}; "
+            f"resume with network.observation_norm={saved}."
         )
+    if obs_norm is not None:
+        _load_module_state("observation norm", obs_norm, saved_norm, path)
     for group in agent.groups:
         _load_module_state(
             f"{group.name} optimizer",
@@ -776,7 +777,7 @@ def _checkpoint_state(
 
 
 def _make_observation_norm(
-    net_cfg: DictConfig, obs_dim: int, agent: Agent, device
+    net_cfg: DictConfig, obs_dim: int, device
 ) -> RunningObservationNorm | None:
     """``network.observation_norm``: running statistics every network input is normalised
     with (SimBa's RSNorm); the replay buffer keeps raw observations."""
@@ -854,7 +855,7 @@ def train(
     action_spec = eval_env.action_spec_unbatched
     agent = make_agent(cfg, obs_dim, action_spec)
     agent.loss_module.to(device)
-    obs_norm = _make_observation_norm(cfg.network, obs_dim, agent, device)
+    obs_norm = _make_observation_norm(cfg.network, obs_dim, device)
     eval_policy = agent.eval_policy or agent.actor
     policy = agent.actor
     value_fn = agent.value_fn

@@ -393,17 +393,18 @@ class TestNetworkOptions:
         torch.testing.assert_close(stats["loc"], stored.mean(0))
         torch.testing.assert_close(stats["var"], stored.var(0, unbiased=False))
 
-    def test_resume_without_statistics_is_refused(self, tmp_path):
-        common.train(make_cfg("vlearn", tmp_path), vlearn_train.make_agent)
+    @pytest.mark.parametrize("trained_with", [False, True], ids=["raw", "normalised"])
+    def test_resume_with_the_other_observation_norm_is_refused(
+        self, tmp_path, trained_with
+    ):
+        norm = f"network.observation_norm={str(trained_with).lower()}"
+        other = f"network.observation_norm={str(not trained_with).lower()}"
+        common.train(make_cfg("vlearn", tmp_path, norm), vlearn_train.make_agent)
         ckpt = tmp_path / "vlearn" / "checkpoints" / "last.pt"
         cfg = make_cfg(
-            "vlearn",
-            tmp_path,
-            "collector.total_frames=1200",
-            "network.observation_norm=true",
-            f"resume={ckpt}",
+            "vlearn", tmp_path, "collector.total_frames=1200", other, f"resume={ckpt}"
         )
-        with pytest.raises(CheckpointError, match="network.observation_norm=false"):
+        with pytest.raises(CheckpointError, match=f"resume with {norm}"):
             vlearn_train.main(cfg)
 
 
