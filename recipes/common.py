@@ -620,6 +620,9 @@ class Agent:
     eval_policy: nn.Module | None = None
     # rollout -> V(s_t): enables the eval/value_error diagnostic (V against MC returns)
     value_fn: Callable[[TensorDictBase], torch.Tensor] | None = None
+    # batch -> the critic's loss alone (writing the batch's priority): enables
+    # optim.critic_updates > 1, critic-only steps between the joint ones
+    critic_loss_fn: Callable[[TensorDictBase], torch.Tensor] | None = None
 
 
 def _check_counts(cfg: DictConfig) -> None:
@@ -683,6 +686,45 @@ def _make_update(agent: Agent, max_grad_norm: float, replay_buffer, prioritized:
         return TensorDict(scalars, [])
 
     return update
+
+
+def _make_critic_update(
+    agent: Agent, max_grad_norm: float, replay_buffer, prioritized: bool
+):
+    """A critic-only step: the critic group descends ``agent.critic_loss_fn`` and the
+    critics' targets follow (``target_updater.step_critic``); actor and old policy stay.
+    """
+    (critic,) = [group for group in agent.groups if group.name == "critic"]
+
+    def critic_update(batch: TensorDictBase) -> TensorDictBase:
+        loss = agent.critic_loss_fn(batch)
+        critic.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        norm = nn.utils.clip_grad_norm_(critic.params, max_grad_norm)
+        critic.optimizer.step()
+        agent.target_updater.step_critic()
+        if prioritized:
+            replay_buffer.update_tensordict_priority(batch)
+        return TensorDict({"loss_critic": loss.detach(), "grad_norm_critic": norm}, [])
+
+    return critic_update
+
+
+def _check_critic_updates(cfg: DictConfig, agent: Agent | None = None) -> int:
+    """``optim.critic_updates``: critic steps per actor step (1: only the joint step).
+    Checked before anything is built, and against the recipe once its agent exists."""
+    n = cfg.optim.get("critic_updates", 1)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ValueError(
+            f"optim.critic_updates={n!r}: expected an integer >= 1, the critic's "
+            "gradient steps per actor step (1 = one joint step, as in the paper)."
+        )
+    if n > 1 and agent is not None and agent.critic_loss_fn is None:
+        raise ValueError(
+            f"optim.critic_updates={n}: recipe {cfg.algorithm!r} has no critic-only "
+            "loss (Agent.critic_loss_fn); set optim.critic_updates=1."
+        )
+    return n
 
 
 @dataclass
@@ -821,6 +863,7 @@ def train(
         make_agent: ``(cfg, obs_dim, action_spec) -> Agent``, the recipe's only part.
     """
     _check_counts(cfg)
+    _check_critic_updates(cfg)
     algorithm = cfg.algorithm
     resume_state = (
         load_checkpoint(cfg.resume, algorithm=algorithm) if cfg.resume else None
@@ -854,6 +897,7 @@ def train(
     obs_dim = eval_env.observation_spec["observation"].shape[-1]
     action_spec = eval_env.action_spec_unbatched
     agent = make_agent(cfg, obs_dim, action_spec)
+    critic_updates = _check_critic_updates(cfg, agent)
     agent.loss_module.to(device)
     obs_norm = _make_observation_norm(cfg.network, obs_dim, device)
     eval_policy = agent.eval_policy or agent.actor
@@ -949,9 +993,24 @@ def train(
     collector.set_seed(cfg.seed + frames)
     collector.reset()
     update = _make_update(agent, cfg.optim.max_grad_norm, replay_buffer, prioritized)
+    critic_update = None
+    if critic_updates > 1:
+        critic_update = _make_critic_update(
+            agent, cfg.optim.max_grad_norm, replay_buffer, prioritized
+        )
     if cfg.compile.enabled:
         update = torch.compile(update, mode=cfg.compile.mode)
+        if critic_update is not None:
+            critic_update = torch.compile(critic_update, mode=cfg.compile.mode)
     updates_per_batch = int(cfg.optim.utd_ratio * cfg.collector.frames_per_batch // ar)
+
+    def sample_batch() -> TensorDictBase:
+        with timeit("sample"):
+            sample = replay_buffer.sample().to(device)
+            if obs_norm is not None:
+                sample = _normalize_transitions(sample, obs_norm)
+        return sample
+
     learning_starts = max(cfg.collector.init_random_frames, cfg.optim.batch_size * ar)
 
     pbar = tqdm.tqdm(
@@ -985,18 +1044,24 @@ def train(
         # --- update --------------------------------------------------------------
         metrics = {}
         if frames >= learning_starts:
-            losses = []
+            losses, critic_losses = [], []
             for _ in range(updates_per_batch):
-                with timeit("sample"):
-                    sample = replay_buffer.sample().to(device)
-                    if obs_norm is not None:
-                        sample = _normalize_transitions(sample, obs_norm)
+                # optim.critic_updates - 1 critic-only steps, each on its own batch,
+                # then the joint step (which steps the critic once more)
+                for _ in range(critic_updates - 1):
+                    with timeit("critic_update"):
+                        critic_losses.append(critic_update(sample_batch()))
+                sample = sample_batch()
                 with timeit("update"):
                     losses.append(update(sample))
             updates += updates_per_batch
             metrics.update(
                 {f"train/{k}": v for k, v in torch.stack(losses).mean().items()}
             )
+            if critic_losses:
+                metrics["train/loss_critic_only_steps"] = torch.stack(
+                    critic_losses
+                ).mean()["loss_critic"]
         collector.update_policy_weights_()
 
         # --- log -----------------------------------------------------------------

@@ -497,3 +497,66 @@ class TestOldPolicyUpdater:
             expected.values(True, True),
         ):
             torch.testing.assert_close(a.data, b)
+
+
+class TestCriticUpdates:
+    def test_critic_steps_critic_updates_times_per_actor_step(self, tmp_path):
+        cfg = make_cfg("vlearn", tmp_path, "optim.critic_updates=3")
+        summary = vlearn_train.main(cfg)
+        ckpt = torch.load(
+            tmp_path / "vlearn" / "checkpoints" / "last.pt", weights_only=False
+        )
+
+        def adam_steps(group: str) -> set[float]:
+            state = ckpt["optimizers"][group]["state"].values()
+            return {float(s["step"]) for s in state}
+
+        assert adam_steps("actor") == {summary["updates"]}
+        assert adam_steps("critic") == {3 * summary["updates"]}
+        assert read_scalar(tmp_path / "vlearn", "train/loss_critic_only_steps")
+
+    def test_critic_only_step_moves_critics_and_targets_but_not_the_policies(
+        self, tmp_path
+    ):
+        from torchrl.data import Bounded
+        from conftest import ACT_DIM, make_batch, OBS_DIM
+
+        cfg = make_cfg("vlearn", tmp_path, "optim.critic_updates=2")
+        spec = Bounded(-1.0, 1.0, shape=(ACT_DIM,))
+        agent = vlearn_train.make_agent(cfg, OBS_DIM, spec)
+        loss = agent.loss_module
+        with torch.no_grad():  # the old policy starts as a copy: make them differ
+            loss.actor_network_params.data.apply_(lambda p: p.add_(0.1))
+        names = (
+            "actor_network_params",
+            "target_actor_network_params",
+            "value_network_params",
+            "target_value_network_params",
+        )
+        before = {n: getattr(loss, n).data.clone() for n in names}
+        step = common._make_critic_update(agent, 40.0, None, prioritized=False)
+        batch = make_batch(agent.actor, batch_size=16)
+        step(batch)
+
+        def moved(name):
+            return not all(
+                torch.equal(a, b)
+                for a, b in zip(
+                    getattr(loss, name).values(True, True),
+                    before[name].values(True, True),
+                )
+            )
+
+        assert [moved(n) for n in names] == [False, False, True, True]
+        assert batch.get("td_error").shape == (16,)
+
+    @pytest.mark.parametrize("value", ["0", "1.5", "true"])
+    def test_critic_updates_must_be_a_positive_integer(self, tmp_path, value):
+        cfg = make_cfg("vlearn", tmp_path, f"optim.critic_updates={value}")
+        with pytest.raises(ValueError, match="optim.critic_updates"):
+            vlearn_train.main(cfg)
+
+    def test_recipe_without_a_critic_only_loss_refuses_critic_updates(self, tmp_path):
+        cfg = make_cfg("sac", tmp_path, "+optim.critic_updates=2")
+        with pytest.raises(ValueError, match="no critic-only loss"):
+            sac_train.main(cfg)

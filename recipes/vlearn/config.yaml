@@ -37,6 +37,7 @@ replay_buffer:
 optim:
   batch_size: 256     # transitions per gradient step
   utd_ratio: 1.0      # gradient steps per policy step (SPEC §4)
+  critic_updates: 1   # critic steps per actor step: > 1 adds critic-only steps (own batches) before each joint one
   actor_lr: 3.0e-4    # Adam step size of the actor
   critic_lr: 3.0e-4   # Adam step size of the V networks
   adam_eps: 1.0e-8    # Adam epsilon

@@ -41,11 +41,17 @@ class TargetUpdater(SoftUpdate):
         self.hard_copy_every, self.updates = hard_copy_every, 0
 
     @torch.no_grad()
-    def step(self) -> None:
+    def step_critic(self) -> None:
+        """The critics' targets alone, after a critic-only step (optim.critic_updates)."""
         loss = self.loss
         loss.target_value_network_params.data.lerp_(
             loss.value_network_params.data, self.tau
         )
+
+    @torch.no_grad()
+    def step(self) -> None:
+        loss = self.loss
+        self.step_critic()
         self.updates += 1
         old, current = (
             loss.target_actor_network_params.data,
@@ -151,14 +157,24 @@ def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
     value = make_critic(cfg.network, obs_dim)
     loss, updater = make_loss_module(cfg, actor, value)
     eval_policy = ProjectedMeanPolicy(loss, actor) if cfg.eval.projected_mean else None
+
+    def critic_loss_fn(batch: TensorDictBase) -> torch.Tensor:
+        # the importance weights need the projected policy, but no actor gradient
+        with torch.no_grad():
+            policy = loss.policy_params(batch)
+        value, meta = loss.critic_loss(batch, policy)
+        batch.set(loss.tensor_keys.priority, meta["td_error"])
+        return value
+
     return Agent(
         actor,
         loss,
         updater,
         make_optimizers(cfg, loss),
         eval_policy=eval_policy,
-        # min over the ensemble, the estimate the advantage uses (SPEC §4)
-        value_fn=lambda rollout: loss.state_values(rollout).min(0).values,
+        # the ensemble combined as the advantage combines it (SPEC §4: the min)
+        value_fn=lambda rollout: loss._combine(loss.state_values(rollout)),
+        critic_loss_fn=critic_loss_fn,
     )
 
 

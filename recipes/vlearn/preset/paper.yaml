@@ -12,6 +12,7 @@ network:
 optim:
   batch_size: 256
   utd_ratio: 1.0
+  critic_updates: 1
   actor_lr: 3.0e-4
   critic_lr: 3.0e-4
   max_grad_norm: 40.0
