@@ -560,3 +560,56 @@ class TestCriticUpdates:
         cfg = make_cfg("sac", tmp_path, "+optim.critic_updates=2")
         with pytest.raises(ValueError, match="no critic-only loss"):
             sac_train.main(cfg)
+
+
+class TestEntropyControl:
+    @staticmethod
+    def make_loss(tmp_path, *overrides, action_dim=3):
+        from torchrl.data import Bounded
+
+        cfg = make_cfg("vlearn", tmp_path, *overrides)
+        spec = Bounded(-1.0, 1.0, shape=(action_dim,))
+        agent = vlearn_train.make_agent(cfg, 4, spec)
+        return agent.loss_module, agent.target_updater
+
+    def test_off_by_default(self, tmp_path):
+        loss, _ = self.make_loss(tmp_path)
+        assert loss.projection.projection.entropy_control is None
+
+    def test_bounds_are_per_action_dimension_and_start_at_the_initial_policy(
+        self, tmp_path
+    ):
+        loss, _ = self.make_loss(
+            tmp_path,
+            "projection.entropy.enabled=true",
+            "projection.entropy.target=-0.5",
+            "network.default_policy_scale=0.5",
+            action_dim=3,
+        )
+        control = loss.projection.projection.entropy_control
+        assert control.target == pytest.approx(-1.5)
+        per_dim = 0.5 * math.log(2 * math.pi * math.e) + math.log(0.5)
+        assert control.initial == pytest.approx(3 * per_dim)
+
+    def test_each_joint_update_advances_the_schedule(self, tmp_path):
+        loss, updater = self.make_loss(tmp_path, "projection.entropy.enabled=true")
+        for _ in range(3):
+            updater.step()
+        assert int(loss.projection.projection.entropy_step) == 3
+        updater.step_critic()  # a critic-only step is not a policy update
+        assert int(loss.projection.projection.entropy_step) == 3
+
+    def test_equality_sets_the_projected_policys_entropy(self, tmp_path):
+        cfg = make_cfg(
+            "vlearn",
+            tmp_path,
+            "projection.entropy.enabled=true",
+            "projection.entropy.equality=true",
+            "projection.entropy.schedule=constant",
+            "projection.entropy.target=-1.0",
+        )
+        vlearn_train.main(cfg)
+        entropy = read_scalar(tmp_path / "vlearn", "train/entropy")
+        assert entropy  # cartpole: one action dimension
+        for _, value in entropy:
+            assert value == pytest.approx(-1.0, abs=1e-4)

@@ -72,6 +72,14 @@ projection:
   kind: kl               # kl | w2 | frobenius | none (no trust region)
   mean_bound: 0.05       # eps_mu, bound on the mean part of the distance
   cov_bound: 5.0e-3      # eps_Sigma, bound on the covariance part
+  entropy:               # TRPL's entropy control after the projection (SPEC §5); bounds in nats per action dim
+    enabled: false
+    target: -0.5         # final bound beta (x action dim); -0.5 nats is a std of about 0.15
+    initial: null        # beta_0 (x action dim); null: the initial policy's, 0.5 ln(2 pi e) + ln(default_policy_scale)
+    schedule: linear     # constant | linear | exponential, over joint updates
+    total_updates: 40000 # linear: updates from initial to target
+    decay: 0.9999        # exponential: beta_t = target + (initial - target) decay^t
+    equality: false      # false: H >= beta_t (a floor); true: H = beta_t (the schedule sets the entropy)
 
 eval:
   every_frames: 10000    # evaluate every this many frames, and at the end

@@ -12,6 +12,8 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
+import math
+
 import hydra
 import torch
 from omegaconf import DictConfig
@@ -19,7 +21,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import optim
 from torchrl.objectives import SoftUpdate
-from torchrl_vlearn.modules import TRPLProjection
+from torchrl_vlearn.modules import EntropyControl, TRPLProjection
 from torchrl_vlearn.objectives import VLearnLoss
 
 from recipes.common import Agent, make_actor, make_critic, OptimizerGroup, train
@@ -61,6 +63,8 @@ class TargetUpdater(SoftUpdate):
             old.lerp_(current, self.tau_pi)
         elif self.updates % self.hard_copy_every == 0:
             old.copy_(current)
+        if loss.projection is not None:  # the entropy schedule counts updates
+            loss.projection.step()
 
     def state_dict(self) -> dict:
         # the hard-copy phase survives a resume: copies keep their every-K rhythm
@@ -100,12 +104,44 @@ class ProjectedMeanPolicy(TensorDictModuleBase):
         return tensordict
 
 
-def make_loss_module(cfg: DictConfig, actor, value) -> tuple[VLearnLoss, TargetUpdater]:
+def make_entropy_control(cfg: DictConfig, action_dim: int) -> EntropyControl | None:
+    """``projection.entropy.*``: TRPL's entropy bound after the projection (SPEC §5).
+
+    Bounds are given in nats per action dimension and scaled by ``action_dim``; the
+    schedule's start defaults to the initial policy's entropy (a Gaussian of std
+    ``network.default_policy_scale`` in each dimension).
+    """
+    e = cfg.projection.get("entropy")
+    if e is None or not e.enabled:
+        return None
+    initial = e.initial
+    if initial is None:
+        scale = cfg.network.default_policy_scale
+        initial = 0.5 * math.log(2 * math.pi * math.e) + math.log(scale)
+    return EntropyControl(
+        target=e.target * action_dim,
+        initial=initial * action_dim,
+        schedule=e.schedule,
+        total_steps=e.total_updates,
+        decay=e.decay,
+        equality=e.equality,
+    )
+
+
+def make_loss_module(
+    cfg: DictConfig, actor, value, action_dim: int
+) -> tuple[VLearnLoss, TargetUpdater]:
     """``VLearnLoss`` with its TRPL projection, and the target / old-policy updater."""
     p, lc = cfg.projection, cfg.loss
     projection = None
     if p.kind != "none":
-        projection = TRPLProjection(p.kind, p.mean_bound, p.cov_bound, cov_type="diag")
+        projection = TRPLProjection(
+            p.kind,
+            p.mean_bound,
+            p.cov_bound,
+            cov_type="diag",
+            entropy_control=make_entropy_control(cfg, action_dim),
+        )
     loss = VLearnLoss(
         actor,
         value,
@@ -155,7 +191,7 @@ def make_optimizers(cfg: DictConfig, loss: VLearnLoss) -> list[OptimizerGroup]:
 def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
     actor = make_actor(cfg.network, obs_dim, action_spec)
     value = make_critic(cfg.network, obs_dim)
-    loss, updater = make_loss_module(cfg, actor, value)
+    loss, updater = make_loss_module(cfg, actor, value, action_spec.shape[-1])
     eval_policy = ProjectedMeanPolicy(loss, actor) if cfg.eval.projected_mean else None
 
     def critic_loss_fn(batch: TensorDictBase) -> torch.Tensor:

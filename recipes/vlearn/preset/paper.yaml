@@ -31,3 +31,5 @@ projection:
   kind: kl
   mean_bound: 0.05
   cov_bound: 5.0e-3
+  entropy:
+    enabled: false
