@@ -241,6 +241,51 @@ class TestVLearnLoss:
             torch.testing.assert_close(grad, expected_grad)
 
     @pytest.mark.parametrize("with_projection", [False, True])
+    def test_vlearn_loss_truncated_score_keeps_the_value_and_weights_the_score(
+        self, tiny_actor, tiny_critic, with_projection
+    ):
+        batch = hand_batch(tiny_actor)  # ratios 2.7, 0.61, 0.14, 1.22: one above 1.5
+        outs, grads = {}, {}
+        for estimator in ("ratio", "truncated_score"):
+            projection = make_projection() if with_projection else None
+            torch.manual_seed(0)  # the same critics for both estimators
+            loss = make_loss(
+                tiny_actor,
+                tiny_critic,
+                projection=projection,
+                ratio_clip=1.5,
+                policy_gradient=estimator,
+            )
+            out = loss(batch.clone())
+            params = list(loss.actor_network_params.values(True, True))
+            policy = loss.policy_params(batch.clone())
+            log_prob = policy["proj_log_prob"]
+            rho = torch.minimum(
+                (log_prob - batch["action_log_prob"]).exp(), torch.tensor(1.5)
+            )
+            values = loss.state_values(batch).min(0).values
+            next_values = loss.state_values(batch["next"]).min(0).values
+            alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
+            advantage = (
+                batch["next", "reward"].squeeze(-1) + GAMMA * alive * next_values
+            ).detach() - values.detach()
+            # the score-function form: rho_bar * grad log pi~ * A, for every sample
+            score = -(rho.detach() * log_prob * advantage).mean()
+            outs[estimator] = out["loss_actor"].detach()
+            grads[estimator] = torch.autograd.grad(out["loss_actor"], params)
+            if estimator == "truncated_score":
+                for grad, expected in zip(
+                    grads[estimator], torch.autograd.grad(score, params)
+                ):
+                    torch.testing.assert_close(grad, expected)
+        torch.testing.assert_close(outs["ratio"], outs["truncated_score"])
+        # the truncated sample is the only difference, and it makes one
+        assert not all(
+            torch.allclose(a, b)
+            for a, b in zip(grads["ratio"], grads["truncated_score"])
+        )
+
+    @pytest.mark.parametrize("with_projection", [False, True])
     def test_vlearn_loss_gradient_routing(
         self, tiny_actor, tiny_critic, with_projection
     ):
@@ -583,6 +628,10 @@ class TestVLearnLossInputs:
                 {"ensemble_reduction": "max"},
                 r"ensemble_reduction='max'; choose one of \['min', 'mean'\]",
             ),
+            (
+                {"policy_gradient": "reinforce"},
+                r"policy_gradient='reinforce'; choose one of \['ratio', 'truncated_score'\]",
+            ),
         ],
         ids=[
             "critic_loss",
@@ -591,6 +640,7 @@ class TestVLearnLossInputs:
             "reduction",
             "num_value_nets",
             "ensemble_reduction",
+            "policy_gradient",
         ],
     )
     def test_vlearn_loss_rejects_bad_options(

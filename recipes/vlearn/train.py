@@ -152,6 +152,7 @@ def make_loss_module(
         trust_region_coef=lc.trust_region_coef,
         advantage_normalization=lc.advantage_normalization,
         ensemble_reduction=lc.ensemble_reduction,
+        policy_gradient=lc.policy_gradient,
         entropy_coef=lc.entropy_coef,
     )
     loss.make_value_estimator(gamma=lc.gamma)

@@ -116,3 +116,7 @@ def _ensemble_mean(values: Tensor) -> Tensor:
 
 # How the critic ensemble ([N, *batch]) combines into one value for targets and advantage.
 _ENSEMBLE_REDUCTIONS = {"min": _ensemble_min, "mean": _ensemble_mean}
+
+# The actor's estimators (VLearnLoss(policy_gradient=...)): differentiate the truncated
+# ratio (SPEC §4), or weight the score by the detached truncated ratio (IMPALA).
+_POLICY_GRADIENTS = ("ratio", "truncated_score")

@@ -21,6 +21,7 @@ from torchrl_vlearn.objectives._checks import _as_tuple, _check_options, _gaussi
 from torchrl_vlearn.objectives._targets import (
     _ENSEMBLE_REDUCTIONS,
     _NEEDS_TARGET_VALUE,
+    _POLICY_GRADIENTS,
     _TARGETS,
     clip_fraction,
     effective_sample_size,
@@ -120,6 +121,13 @@ class VLearnLoss(LossModule):
             bias compounds through bootstrapping (a fixed point near
             :math:`-\gamma\delta/(1-\gamma)` for a twin spread :math:`\delta`); the mean
             has no such bias. Defaults to ``"min"``.
+        policy_gradient (str, optional): the actor's estimator. ``"ratio"`` (SPEC §4)
+            differentiates :math:`\rho = \min(\tilde\pi/b, \epsilon_\rho)`, so a
+            truncated sample gives no gradient. ``"truncated_score"`` (IMPALA's form) uses
+            :math:`\bar\rho\,\nabla\log\tilde\pi(a|s)\,\hat A`: the same value and
+            the same gradient where :math:`\rho < \epsilon_\rho`, and a gradient of
+            weight :math:`\epsilon_\rho` where the ratio is truncated (the trust
+            region, not the truncation, then limits the step). Defaults to ``"ratio"``.
         entropy_coef (float, optional): weight of the bonus ``loss_entropy`` :math:`=
             -c\,H(\tilde\pi)`; the entry exists only if positive. Defaults to ``0.0``.
         loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"`` for the
@@ -260,6 +268,7 @@ class VLearnLoss(LossModule):
         trust_region_coef: float = 1.0,
         advantage_normalization: bool = False,
         ensemble_reduction: str = "min",
+        policy_gradient: str = "ratio",
         entropy_coef: float = 0.0,
         loss_function: str = "l2",
         reduction: str = "mean",
@@ -286,6 +295,11 @@ class VLearnLoss(LossModule):
                 f"ensemble_reduction={ensemble_reduction!r}; choose one of "
                 f"{list(_ENSEMBLE_REDUCTIONS)} (SPEC §3 uses 'min')."
             )
+        if policy_gradient not in _POLICY_GRADIENTS:
+            raise ValueError(
+                f"policy_gradient={policy_gradient!r}; choose one of "
+                f"{list(_POLICY_GRADIENTS)} (SPEC §4 uses 'ratio')."
+            )
         super().__init__()
         self.convert_to_functional(
             actor_network, "actor_network", create_target_params=True
@@ -309,6 +323,7 @@ class VLearnLoss(LossModule):
         self.advantage_normalization = advantage_normalization
         self.ensemble_reduction = ensemble_reduction
         self._combine = _ENSEMBLE_REDUCTIONS[ensemble_reduction]
+        self.policy_gradient = policy_gradient
         self.loss_function = loss_function
         self.reduction = reduction
         self.deactivate_vmap = deactivate_vmap
@@ -568,11 +583,13 @@ class VLearnLoss(LossModule):
             if self.advantage_normalization:
                 used = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
         keys = self.tensor_keys
+        log_prob = policy.get(keys.proj_log_prob)
         ratio = importance_weights(
-            policy.get(keys.proj_log_prob),
-            tensordict.get(keys.behaviour_log_prob),
-            self.ratio_clip,
+            log_prob, tensordict.get(keys.behaviour_log_prob), self.ratio_clip
         )
+        if self.policy_gradient == "truncated_score":
+            # value rho_bar, gradient rho_bar * grad log pi~: truncated samples still pull
+            ratio = ratio.detach() * torch.exp(log_prob - log_prob.detach())
         loss = self._reduce_loss(
             -ratio * used, tensordict, weights=self._priority(tensordict)
         )

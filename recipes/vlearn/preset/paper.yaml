@@ -21,6 +21,7 @@ loss:
   critic_loss: wis
   num_value_nets: 2
   ensemble_reduction: min
+  policy_gradient: ratio
   ratio_clip: 1.0
   trust_region_coef: 1.0
   advantage_normalization: false
