@@ -1049,8 +1049,9 @@ def train(
                 # optim.critic_updates - 1 critic-only steps, each on its own batch,
                 # then the joint step (which steps the critic once more)
                 for _ in range(critic_updates - 1):
+                    critic_sample = sample_batch()
                     with timeit("critic_update"):
-                        critic_losses.append(critic_update(sample_batch()))
+                        critic_losses.append(critic_update(critic_sample))
                 sample = sample_batch()
                 with timeit("update"):
                     losses.append(update(sample))
