@@ -658,6 +658,13 @@ def _append_eval_row(path: Path, row: dict) -> None:
         writer.writerow(row)
 
 
+def _clip_and_step(group: OptimizerGroup, max_grad_norm: float) -> torch.Tensor:
+    """Clip the group's gradient norm, step its optimiser; the norm before clipping."""
+    norm = nn.utils.clip_grad_norm_(group.params, max_grad_norm)
+    group.optimizer.step()
+    return norm
+
+
 def _make_update(agent: Agent, max_grad_norm: float, replay_buffer, prioritized: bool):
     loss_module, groups = agent.loss_module, agent.groups
 
@@ -671,9 +678,7 @@ def _make_update(agent: Agent, max_grad_norm: float, replay_buffer, prioritized:
         sum(out[k] for group in groups for k in group.loss_keys).backward()
         metrics = {}
         for group in groups:  # in list order: the critic steps first (SPEC §4)
-            norm = nn.utils.clip_grad_norm_(group.params, max_grad_norm)
-            metrics[f"grad_norm_{group.name}"] = norm
-            group.optimizer.step()
+            metrics[f"grad_norm_{group.name}"] = _clip_and_step(group, max_grad_norm)
         agent.target_updater.step()
         if prioritized:
             replay_buffer.update_tensordict_priority(batch)
@@ -700,8 +705,7 @@ def _make_critic_update(
         loss = agent.critic_loss_fn(batch)
         critic.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        norm = nn.utils.clip_grad_norm_(critic.params, max_grad_norm)
-        critic.optimizer.step()
+        norm = _clip_and_step(critic, max_grad_norm)
         agent.target_updater.step_critic()
         if prioritized:
             replay_buffer.update_tensordict_priority(batch)

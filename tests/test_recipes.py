@@ -300,9 +300,9 @@ class TestConfig:
 
 
 class TestPlot:
-    def test_plot_writes_png_and_markdown_table(self, tmp_path):
-        from torchrl_vlearn import plot
-
+    @staticmethod
+    def write_runs(tmp_path):
+        """4 seeds of Vlearn and of V-trace; return = frames / 100 + offset + seed."""
         for algorithm, variant, offset in [
             ("vlearn", "wis", 0.0),
             ("vlearn", "vtrace", -50.0),
@@ -324,11 +324,36 @@ class TestPlot:
                 # the csv logger's time spent evaluating: not a run directory
                 (run / "scalars" / "time").mkdir(parents=True)
                 (run / "scalars" / "time" / "eval.csv").write_text("1000,0.5\n")
+
+    def test_plot_writes_png_and_markdown_table(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
         out = tmp_path / "fig" / "curves.png"
         table = plot.main([str(tmp_path), "--out", str(out), "--reps", "100"])
         assert out.stat().st_size > 0 and out.with_suffix(".md").exists()
+        # final: IQM of 20 + seed over seeds 0..3; mean over evaluations: of 10 + seed
         assert "| cartpole-swingup | vlearn | 2000 | 4 | 21.5 [" in table
+        assert "| 11.5 [" in table.split("| vlearn | ")[1].splitlines()[0]
         assert "| cartpole-swingup | vlearn-vtrace | 2000 | 4 |" in table
+
+    def test_max_frames_compares_runs_at_equal_frames(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        out = tmp_path / "curves.png"
+        table = plot.main(
+            [str(tmp_path), "--out", str(out), "--reps", "100", "--max-frames", "1000"]
+        )
+        row = table.split("| vlearn | ")[1].splitlines()[0]
+        assert row.startswith("1000 | 4 | 11.5 [") and "| 6.5 [" in row
+
+    def test_max_frames_below_every_evaluation_is_an_error(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        with pytest.raises(ValueError, match="--max-frames=-1"):
+            plot.main([str(tmp_path), "--out", str(tmp_path / "c.png"), "--max-frames", "-1"])
 
 
 class TestNetworkOptions:

@@ -158,6 +158,18 @@ class TestVLearnLoss:
         torch.testing.assert_close(out["importance_weight_mean"], rho.mean().detach())
         assert out["clip_fraction"].item() == 0.25
 
+    @pytest.mark.parametrize("reduction", ["min", "mean"])
+    def test_combined_state_values_follow_ensemble_reduction(
+        self, tiny_actor, tiny_critic, reduction
+    ):
+        loss = make_loss(tiny_actor, tiny_critic, ensemble_reduction=reduction)
+        perturb_(loss.value_network_params, 0.3, seed=4)
+        batch = hand_batch(tiny_actor)
+        values = linear_values(loss.value_network_params, batch["observation"])
+        expected = values.min(0).values if reduction == "min" else values.mean(0)
+        torch.testing.assert_close(loss.state_values(batch), values)
+        torch.testing.assert_close(loss.state_values(batch, combined=True), expected)
+
     def test_vlearn_loss_mean_ensemble_reduction_in_target_and_advantage(
         self, tiny_actor, tiny_critic
     ):

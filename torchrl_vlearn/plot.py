@@ -9,7 +9,10 @@ Each run directory (written by ``recipes/*/train.py``) holds ``config.yaml`` and
 Runs are grouped by task (``env.name``) and method (``algorithm``, plus the critic variant
 for Vlearn: ``vlearn-vtrace``, ``vlearn-none``). Per group and evaluation point the figure
 shows the interquartile mean (IQM) over seeds with a 95% stratified-bootstrap confidence
-band, as rliable does (Agarwal et al., 2021); the markdown table gives the final returns.
+band, as rliable does (Agarwal et al., 2021); the markdown table gives the final returns and
+each run's mean over its evaluations (the area under its curve per frame, less noisy than one
+final evaluation: the measure to compare single-seed sweep points by). ``--max-frames``
+cuts every run at one frame budget, so longer runs compare with shorter ones at equal frames.
 
 .. math::
     \mathrm{IQM}(x_{1..n}) = \frac{1}{n - 2\lfloor n/4 \rfloor}
@@ -123,15 +126,25 @@ def method_label(cfg: dict) -> str:
     return _label(cfg)
 
 
-def load_runs(paths: list[str]) -> dict[tuple[str, str], list[dict]]:
-    """``{(task, method): [{"frames", "returns", "seed", "action_repeat"}, ...]}``."""
+def load_runs(
+    paths: list[str], max_frames: int | None = None
+) -> dict[tuple[str, str], list[dict]]:
+    """``{(task, method): [{"frames", "returns", "seed", "action_repeat"}, ...]}``, the
+    evaluations up to ``max_frames`` (all when ``None``)."""
     groups = defaultdict(list)
     for run_dir, cfg in find_runs(paths):
         with open(run_dir / "eval.csv") as f:
             rows = list(csv.DictReader(f))
         # A resumed run may repeat evaluations after its checkpoint: keep the last one.
         by_frame = {int(r["frames"]): float(r["return_mean"]) for r in rows}
-        frames = np.array(sorted(by_frame))
+        frames = np.array(
+            sorted(f for f in by_frame if max_frames is None or f <= max_frames)
+        )
+        if not len(frames):
+            raise ValueError(
+                f"{run_dir}: no evaluation at or below --max-frames={max_frames} "
+                f"(its first is at {min(by_frame)} frames); raise --max-frames."
+            )
         groups[(cfg["env"]["name"], _label(cfg))].append(
             {
                 "frames": frames,
@@ -154,17 +167,20 @@ def _aligned(runs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
 
 def _table(groups, reps: int, seed: int) -> str:
     lines = [
-        "| task | method | frames | seeds | IQM final return [95% CI] | mean ± std |",
-        "|---|---|---|---|---|---|",
+        "| task | method | frames | seeds | IQM final return [95% CI] | mean ± std "
+        "| IQM mean over evaluations [95% CI] |",
+        "|---|---|---|---|---|---|---|",
     ]
     for (task, method), runs in sorted(groups.items()):
         grid, scores = _aligned(runs)
-        final = scores[:, -1]
+        final, average = scores[:, -1], scores.mean(axis=1)
         low, high = bootstrap_ci([final], reps=reps, seed=seed)
+        avg_low, avg_high = bootstrap_ci([average], reps=reps, seed=seed)
         lines.append(
             f"| {task} | {method} | {int(grid[-1])} | {len(runs)} | "
             f"{iqm(final):.1f} [{low:.1f}, {high:.1f}] | "
-            f"{final.mean():.1f} ± {final.std():.1f} |"
+            f"{final.mean():.1f} ± {final.std():.1f} | "
+            f"{iqm(average):.1f} [{avg_low:.1f}, {avg_high:.1f}] |"
         )
     return "\n".join(lines)
 
@@ -200,6 +216,12 @@ def main(argv: list[str] | None = None) -> str:
     )
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap RNG seed")
+    parser.add_argument(
+        "--max-frames",
+        type=int,
+        default=None,
+        help="use only the evaluations up to this many frames (compare at equal frames)",
+    )
     args = parser.parse_args(argv)
 
     import matplotlib
@@ -207,7 +229,7 @@ def main(argv: list[str] | None = None) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = load_runs(args.runs)
+    groups = load_runs(args.runs, args.max_frames)
     tasks = sorted({task for task, _ in groups})
     fig, axes = plt.subplots(
         1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False

@@ -12,7 +12,6 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
-import math
 
 import hydra
 import torch
@@ -21,7 +20,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import optim
 from torchrl.objectives import SoftUpdate
-from torchrl_vlearn.modules import EntropyControl, TRPLProjection
+from torchrl_vlearn.modules import EntropyControl, gaussian_entropy, TRPLProjection
 from torchrl_vlearn.objectives import VLearnLoss
 
 from recipes.common import Agent, make_actor, make_critic, OptimizerGroup, train
@@ -114,13 +113,14 @@ def make_entropy_control(cfg: DictConfig, action_dim: int) -> EntropyControl | N
     e = cfg.projection.get("entropy")
     if e is None or not e.enabled:
         return None
-    initial = e.initial
-    if initial is None:
-        scale = cfg.network.default_policy_scale
-        initial = 0.5 * math.log(2 * math.pi * math.e) + math.log(scale)
+    if e.initial is None:
+        scale = torch.full((action_dim,), float(cfg.network.default_policy_scale))
+        initial = gaussian_entropy(scale).item()
+    else:
+        initial = e.initial * action_dim
     return EntropyControl(
         target=e.target * action_dim,
-        initial=initial * action_dim,
+        initial=initial,
         schedule=e.schedule,
         total_steps=e.total_updates,
         decay=e.decay,
@@ -210,7 +210,7 @@ def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
         make_optimizers(cfg, loss),
         eval_policy=eval_policy,
         # the ensemble combined as the advantage combines it (SPEC §4: the min)
-        value_fn=lambda rollout: loss._combine(loss.state_values(rollout)),
+        value_fn=lambda rollout: loss.state_values(rollout, combined=True),
         critic_loss_fn=critic_loss_fn,
     )
 

@@ -503,16 +503,19 @@ class VLearnLoss(LossModule):
         return values
 
     def state_values(
-        self, tensordict: TensorDictBase, *, target: bool = False
+        self, tensordict: TensorDictBase, *, target: bool = False, combined: bool = False
     ) -> Tensor:
-        """The ensemble's :math:`V_i(s)` (or the targets' :math:`\\bar V_i(s)`), ``[N, *batch]``.
+        """The ensemble's :math:`V_i(s)` (or the targets' :math:`\\bar V_i(s)`), ``[N, *batch]``;
+        with ``combined=True`` reduced over the ensemble as the targets and advantages
+        are (``ensemble_reduction``), ``[*batch]``.
 
         For diagnostics and evaluation, e.g. the value error against Monte-Carlo returns.
         """
         params = (
             self.target_value_network_params if target else self.value_network_params
         )
-        return self._ensemble(tensordict.select(*self.value_network.in_keys), params)
+        values = self._ensemble(tensordict.select(*self.value_network.in_keys), params)
+        return self._combine(values) if combined else values
 
     def _ensemble(self, states: TensorDictBase, params: TensorDictParams) -> Tensor:
         value = self._vmap_value(states, params).get(self.tensor_keys.value)
