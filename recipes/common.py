@@ -38,7 +38,12 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+from tensordict.nn import (
+    AddStateIndependentNormalScale,
+    InteractionType,
+    NormalParamExtractor,
+    TensorDictModule,
+)
 from torch import nn
 from torchrl._utils import timeit
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -296,7 +301,9 @@ def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticA
     """Gaussian policy ``observation -> (loc, scale) -> action``, with ``action_log_prob``.
 
     ``network.distribution`` is ``"tanh_normal"`` (squashed into the action box, TorchRL's
-    SAC default) or ``"normal"`` (unbounded; the simulator clamps the control).
+    SAC default) or ``"normal"`` (unbounded; the simulator clamps the control). The std is
+    an output of the network, or with ``network.state_dependent_std=false`` one learned
+    parameter per action dimension; both start at ``network.default_policy_scale``.
     """
     if net_cfg.distribution not in _DISTRIBUTIONS:
         raise ValueError(
@@ -304,13 +311,19 @@ def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticA
             f"{list(_DISTRIBUTIONS)}."
         )
     act_dim = action_spec.shape[-1]
-    net = nn.Sequential(
-        _mlp(obs_dim, 2 * act_dim, net_cfg),
-        NormalParamExtractor(
-            scale_mapping=f"biased_softplus_{net_cfg.default_policy_scale}",
-            scale_lb=net_cfg.scale_lb,
-        ),
-    )
+    scale_mapping = f"biased_softplus_{net_cfg.default_policy_scale}"
+    if net_cfg.get("state_dependent_std", True):
+        net = nn.Sequential(
+            _mlp(obs_dim, 2 * act_dim, net_cfg),
+            NormalParamExtractor(scale_mapping=scale_mapping, scale_lb=net_cfg.scale_lb),
+        )
+    else:  # the network outputs the mean; one learned std per dimension (PPO's choice)
+        net = nn.Sequential(
+            _mlp(obs_dim, act_dim, net_cfg),
+            AddStateIndependentNormalScale(
+                act_dim, scale_mapping=scale_mapping, scale_lb=net_cfg.scale_lb
+            ),
+        )
     if net_cfg.distribution == "tanh_normal":
         dist_class = TanhNormal
         dist_kwargs = {

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
+from torch import nn
 from torchrl_vlearn.data import uniform_log_prob
 import yaml
 from hydra import compose, initialize_config_dir
@@ -417,6 +419,26 @@ class TestNetworkOptions:
         assert stats["count"] == 200
         torch.testing.assert_close(stats["loc"], stored.mean(0))
         torch.testing.assert_close(stats["var"], stored.var(0, unbiased=False))
+
+    @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
+    def test_state_independent_std_is_one_learned_scale_for_every_state(
+        self, tmp_path, recipe
+    ):
+        cfg = make_cfg(recipe, tmp_path, "network.state_dependent_std=false")
+        summary, agent, _, init_actor = run_capturing(recipe, cfg)
+        assert math.isfinite(summary["final_eval_return"])
+        names = [name for name, _ in agent.actor.named_parameters()]
+        (index,) = [i for i, n in enumerate(names) if "state_independent_scale" in n]
+        learned = list(agent.actor.parameters())[index]
+        assert not torch.equal(learned, init_actor[index])  # the std was trained
+        obs_dim = next(m for m in agent.actor.modules() if isinstance(m, nn.Linear))
+        states = TensorDict(
+            {"observation": torch.randn(5, obs_dim.in_features)}, batch_size=[5]
+        )
+        with torch.no_grad():
+            scale = agent.actor(states)["scale"]
+        assert scale.shape == (5, learned.shape[-1])
+        torch.testing.assert_close(scale, scale[:1].expand_as(scale), rtol=0, atol=0)
 
     @pytest.mark.parametrize("trained_with", [False, True], ids=["raw", "normalised"])
     def test_resume_with_the_other_observation_norm_is_refused(
