@@ -315,7 +315,9 @@ def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticA
     if net_cfg.get("state_dependent_std", True):
         net = nn.Sequential(
             _mlp(obs_dim, 2 * act_dim, net_cfg),
-            NormalParamExtractor(scale_mapping=scale_mapping, scale_lb=net_cfg.scale_lb),
+            NormalParamExtractor(
+                scale_mapping=scale_mapping, scale_lb=net_cfg.scale_lb
+            ),
         )
     else:  # the network outputs the mean; one learned std per dimension (PPO's choice)
         net = nn.Sequential(

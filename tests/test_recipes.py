@@ -339,6 +339,22 @@ class TestPlot:
         assert "| 11.5 [" in table.split("| vlearn | ")[1].splitlines()[0]
         assert "| cartpole-swingup | vlearn-vtrace | 2000 | 4 |" in table
 
+    def test_a_long_command_is_cut_in_the_title_and_whole_in_the_table(self, tmp_path):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from torchrl_vlearn import plot
+
+        argv = [f"results/learning/run_with_a_long_name_{i}" for i in range(40)]
+        fig = plt.figure()
+        command = plot.save_figure(
+            fig, tmp_path / "f.png", "torchrl_vlearn.plot", argv, width=85
+        )
+        title = fig._suptitle.get_text().splitlines()
+        assert len(title) == 4 and title[-1].startswith("…")
+        assert command.endswith(argv[-1])
+
     def test_max_frames_compares_runs_at_equal_frames(self, tmp_path):
         from torchrl_vlearn import plot
 
@@ -355,7 +371,9 @@ class TestPlot:
 
         self.write_runs(tmp_path)
         with pytest.raises(ValueError, match="--max-frames=-1"):
-            plot.main([str(tmp_path), "--out", str(tmp_path / "c.png"), "--max-frames", "-1"])
+            plot.main(
+                [str(tmp_path), "--out", str(tmp_path / "c.png"), "--max-frames", "-1"]
+            )
 
 
 class TestNetworkOptions:

@@ -185,6 +185,9 @@ def _table(groups, reps: int, seed: int) -> str:
     return "\n".join(lines)
 
 
+_TITLE_LINES = 4
+
+
 def save_figure(
     fig, out: Path, module: str, argv: list[str] | None, *, width: int, dpi: int = 120
 ) -> str:
@@ -194,8 +197,13 @@ def save_figure(
     command = f"python -m {module} " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
     )
-    # Wrapped: a command naming several run directories is wider than the figure.
-    fig.suptitle("\n".join(textwrap.wrap(command, width)), fontsize=7)
+    # Wrapped: a command naming several run directories is wider than the figure. A
+    # shell glob can expand to dozens of them; the title keeps the first lines (the
+    # table beside the figure has the whole command).
+    lines = textwrap.wrap(command, width)
+    if len(lines) > _TITLE_LINES:
+        lines = lines[: _TITLE_LINES - 1] + ["… (whole command in the table beside)"]
+    fig.suptitle("\n".join(lines), fontsize=7)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)
@@ -231,17 +239,25 @@ def main(argv: list[str] | None = None) -> str:
 
     groups = load_runs(args.runs, args.max_frames)
     tasks = sorted({task for task, _ in groups})
+    # One colour per method on every panel; two panels a row beyond two tasks.
+    methods = sorted({method for _, method in groups})
+    colours = dict(zip(methods, plt.cm.tab10.colors * (len(methods) // 10 + 1)))
+    ncols = min(len(tasks), 2) if len(tasks) > 2 else len(tasks)
+    nrows = -(-len(tasks) // ncols)
     fig, axes = plt.subplots(
-        1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False
+        nrows, ncols, figsize=(5.5 * ncols, 3.8 * nrows + 0.6), squeeze=False
     )
-    for ax, task in zip(axes[0], tasks):
+    for ax in axes.flat[len(tasks) :]:
+        ax.set_visible(False)
+    for ax, task in zip(axes.flat, tasks):
         for (t, method), runs in sorted(groups.items()):
             if t != task:
                 continue
             grid, scores = _aligned(runs)
             low, high = bootstrap_ci([scores], reps=args.reps, seed=args.seed)
-            (line,) = ax.plot(grid, iqm(scores), label=f"{method} (n={len(runs)})")
-            ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2)
+            colour = colours[method]
+            ax.plot(grid, iqm(scores), color=colour, label=f"{method} (n={len(runs)})")
+            ax.fill_between(grid, low, high, color=colour, alpha=0.2)
         ax.set(
             title=task,
             xlabel="frames (simulator steps)",

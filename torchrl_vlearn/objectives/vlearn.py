@@ -503,7 +503,11 @@ class VLearnLoss(LossModule):
         return values
 
     def state_values(
-        self, tensordict: TensorDictBase, *, target: bool = False, combined: bool = False
+        self,
+        tensordict: TensorDictBase,
+        *,
+        target: bool = False,
+        combined: bool = False,
     ) -> Tensor:
         """The ensemble's :math:`V_i(s)` (or the targets' :math:`\\bar V_i(s)`), ``[N, *batch]``;
         with ``combined=True`` reduced over the ensemble as the targets and advantages
