@@ -241,7 +241,8 @@ def main(argv: list[str] | None = None) -> str:
     tasks = sorted({task for task, _ in groups})
     # One colour per method on every panel; two panels a row beyond two tasks.
     methods = sorted({method for _, method in groups})
-    colours = dict(zip(methods, plt.cm.tab10.colors * (len(methods) // 10 + 1)))
+    palette = plt.cm.tab10.colors if len(methods) <= 10 else plt.cm.tab20.colors
+    colours = dict(zip(methods, palette * (len(methods) // len(palette) + 1)))
     ncols = min(len(tasks), 2) if len(tasks) > 2 else len(tasks)
     nrows = -(-len(tasks) // ncols)
     fig, axes = plt.subplots(
@@ -264,7 +265,7 @@ def main(argv: list[str] | None = None) -> str:
             ylabel="eval return (IQM, 95% CI)",
         )
         ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
-        ax.legend()
+        ax.legend(fontsize="small" if len(methods) > 6 else None)
     out = Path(args.out)
     command = save_figure(fig, out, "torchrl_vlearn.plot", argv, width=85)
 
