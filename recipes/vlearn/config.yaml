@@ -54,7 +54,7 @@ network:
   layer_norm: false          # LayerNorm after each hidden linear layer
   distribution: tanh_normal  # tanh_normal (squashed into the action box) | normal
   default_policy_scale: 1.0  # policy std when the scale head outputs 0 (biased softplus)
-  state_dependent_std: true # false: one learned std per action dim for all states (PPO-style)
+  state_dependent_std: true  # false: one learned std per action dim for all states (PPO-style)
   scale_lb: 1.0e-4           # lower bound of the policy std
 
 loss:
