@@ -311,21 +311,17 @@ def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticA
             f"{list(_DISTRIBUTIONS)}."
         )
     act_dim = action_spec.shape[-1]
-    scale_mapping = f"biased_softplus_{net_cfg.default_policy_scale}"
+    scale = {
+        "scale_mapping": f"biased_softplus_{net_cfg.default_policy_scale}",
+        "scale_lb": net_cfg.scale_lb,
+    }
     if net_cfg.get("state_dependent_std", True):
-        net = nn.Sequential(
-            _mlp(obs_dim, 2 * act_dim, net_cfg),
-            NormalParamExtractor(
-                scale_mapping=scale_mapping, scale_lb=net_cfg.scale_lb
-            ),
-        )
+        out_dim, to_loc_scale = 2 * act_dim, NormalParamExtractor(**scale)
     else:  # the network outputs the mean; one learned std per dimension (PPO's choice)
-        net = nn.Sequential(
-            _mlp(obs_dim, act_dim, net_cfg),
-            AddStateIndependentNormalScale(
-                act_dim, scale_mapping=scale_mapping, scale_lb=net_cfg.scale_lb
-            ),
+        out_dim, to_loc_scale = act_dim, AddStateIndependentNormalScale(
+            act_dim, **scale
         )
+    net = nn.Sequential(_mlp(obs_dim, out_dim, net_cfg), to_loc_scale)
     if net_cfg.distribution == "tanh_normal":
         dist_class = TanhNormal
         dist_kwargs = {

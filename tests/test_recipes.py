@@ -351,7 +351,7 @@ class TestPlot:
         command = plot.save_figure(
             fig, tmp_path / "f.png", "torchrl_vlearn.plot", argv, width=85
         )
-        title = fig._suptitle.get_text().splitlines()
+        title = fig.get_suptitle().splitlines()
         assert len(title) == 4 and title[-1].startswith("…")
         assert command.endswith(argv[-1])
 

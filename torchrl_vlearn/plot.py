@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import shlex
 import sys
 import textwrap
@@ -242,8 +243,8 @@ def main(argv: list[str] | None = None) -> str:
     # One colour per method on every panel; two panels a row beyond two tasks.
     methods = sorted({method for _, method in groups})
     palette = plt.cm.tab10.colors if len(methods) <= 10 else plt.cm.tab20.colors
-    colours = dict(zip(methods, palette * (len(methods) // len(palette) + 1)))
-    ncols = min(len(tasks), 2) if len(tasks) > 2 else len(tasks)
+    colours = dict(zip(methods, itertools.cycle(palette)))
+    ncols = min(len(tasks), 2)
     nrows = -(-len(tasks) // ncols)
     fig, axes = plt.subplots(
         nrows, ncols, figsize=(5.5 * ncols, 3.8 * nrows + 0.6), squeeze=False
