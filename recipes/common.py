@@ -315,7 +315,13 @@ def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticA
         "scale_mapping": f"biased_softplus_{net_cfg.default_policy_scale}",
         "scale_lb": net_cfg.scale_lb,
     }
-    if net_cfg.get("state_dependent_std", True):
+    state_dependent = net_cfg.get("state_dependent_std", True)
+    if not isinstance(state_dependent, bool):
+        raise ValueError(
+            f"network.state_dependent_std={state_dependent!r}: expected true (the "
+            "actor outputs the std) or false (one learned std per action dimension)."
+        )
+    if state_dependent:
         out_dim, to_loc_scale = 2 * act_dim, NormalParamExtractor(**scale)
     else:  # the network outputs the mean; one learned std per dimension (PPO's choice)
         out_dim, to_loc_scale = act_dim, AddStateIndependentNormalScale(

@@ -458,6 +458,11 @@ class TestNetworkOptions:
         assert scale.shape == (5, learned.shape[-1])
         torch.testing.assert_close(scale, scale[:1].expand_as(scale), rtol=0, atol=0)
 
+    def test_state_dependent_std_must_be_a_boolean(self, tmp_path):
+        cfg = make_cfg("vlearn", tmp_path, "network.state_dependent_std=maybe")
+        with pytest.raises(ValueError, match="network.state_dependent_std='maybe'"):
+            vlearn_train.main(cfg)
+
     @pytest.mark.parametrize("trained_with", [False, True], ids=["raw", "normalised"])
     def test_resume_with_the_other_observation_norm_is_refused(
         self, tmp_path, trained_with
