@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -365,6 +366,76 @@ class TestPlot:
         )
         row = table.split("| vlearn | ")[1].splitlines()[0]
         assert row.startswith("1000 | 4 | 11.5 [") and "| 6.5 [" in row
+
+    @staticmethod
+    def write_times(run, phase, rows):
+        (run / "scalars" / "time" / f"{phase}.csv").write_text(
+            "".join(f"{frame},{seconds}\n" for frame, seconds in rows)
+        )
+
+    def test_training_minutes_sum_the_training_phases_but_not_evaluation(
+        self, tmp_path
+    ):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        run = tmp_path / "vlearn-wis-0"
+        self.write_times(run, "collect", [(1000, 60.0), (2000, 120.0)])
+        # sampling starts after the warm-up: no time before its first row
+        self.write_times(run, "update", [(2000, 180.0)])
+        minutes = plot.train_minutes(run, np.array([0, 1000, 2000]))
+        np.testing.assert_allclose(
+            minutes, [0.0, 1.0, 5.0]
+        )  # eval.csv's 0.5 s left out
+
+    def test_a_resumed_runs_clock_is_stitched_at_its_resume_point(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        run = tmp_path / "vlearn-wis-0"
+        # first process: 60 s per 1000 frames up to 3000; killed, resumed from the
+        # checkpoint at 2000 with a fresh clock, then 30 s per 1000 frames
+        self.write_times(
+            run,
+            "collect",
+            [(1000, 60), (2000, 120), (3000, 180), (3000, 30), (4000, 60)],
+        )
+        minutes = plot.train_minutes(run, np.array([2000, 3000, 4000]))
+        np.testing.assert_allclose(minutes, [2.0, 2.5, 3.0])
+
+    def test_a_run_without_time_scalars_has_no_training_minutes(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        assert plot.train_minutes(tmp_path / "vlearn-wis-0", np.array([0])) is None
+        table = plot.main([str(tmp_path), "--out", str(tmp_path / "c.png")])
+        assert table.split("| vlearn | ")[1].splitlines()[0].endswith("| — |")
+
+    def test_time_axis_plots_returns_against_training_minutes(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        for run in tmp_path.iterdir():
+            self.write_times(run, "collect", [(0, 0.0), (1000, 60.0), (2000, 90.0)])
+        out = tmp_path / "time.png"
+        table = plot.main([str(tmp_path), "--out", str(out), "--x-axis", "time"])
+        assert out.stat().st_size > 0
+        assert table.split("| vlearn | ")[1].splitlines()[0].endswith("| 2 |")
+
+    def test_time_axis_names_the_runs_without_times(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        with pytest.raises(ValueError, match="vlearn-wis-0.*Plot them by frames"):
+            plot.main(
+                [str(tmp_path), "--out", str(tmp_path / "c.png"), "--x-axis", "time"]
+            )
+
+    def test_a_path_that_does_not_exist_is_an_error(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        with pytest.raises(FileNotFoundError, match="does not exist.*shell glob"):
+            plot.main([str(tmp_path / "sac_*"), "--out", str(tmp_path / "c.png")])
 
     def test_max_frames_below_every_evaluation_is_an_error(self, tmp_path):
         from torchrl_vlearn import plot

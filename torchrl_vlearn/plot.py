@@ -11,8 +11,16 @@ for Vlearn: ``vlearn-vtrace``, ``vlearn-none``). Per group and evaluation point 
 shows the interquartile mean (IQM) over seeds with a 95% stratified-bootstrap confidence
 band, as rliable does (Agarwal et al., 2021); the markdown table gives the final returns and
 each run's mean over its evaluations (the area under its curve per frame, less noisy than one
-final evaluation: the measure to compare single-seed sweep points by). ``--max-frames``
-cuts every run at one frame budget, so longer runs compare with shorter ones at equal frames.
+final evaluation: the measure to compare single-seed sweep points by) and the training time
+to the last frame. ``--max-frames`` cuts every run at one frame budget, so longer runs compare
+with shorter ones at equal frames; ``--x-axis time`` plots the returns against training
+wall-clock minutes instead of frames (returns per hour, not per frame).
+
+Training time is what the csv logger's ``scalars/time/`` records for the phases that make up
+training (collecting, writing and sampling the replay buffer, the updates), summed; evaluation
+and checkpoints are left out, since how often they run is a harness choice. A resumed run's
+clock restarts with its process; the segments are stitched at the resume point. Times are
+only comparable between runs made on the same machine with the same concurrency.
 
 .. math::
     \mathrm{IQM}(x_{1..n}) = \frac{1}{n - 2\lfloor n/4 \rfloor}
@@ -43,7 +51,19 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-__all__ = ["bootstrap_ci", "find_runs", "iqm", "load_runs", "main", "method_label"]
+__all__ = [
+    "bootstrap_ci",
+    "find_runs",
+    "iqm",
+    "load_runs",
+    "main",
+    "method_label",
+    "train_minutes",
+]
+
+# The recipes' ``time/`` phases that are training (``recipes/common.py``'s training loop);
+# ``eval`` and ``checkpoint`` are not.
+TRAIN_PHASES = ("collect", "extend", "sample", "critic_update", "update")
 
 
 def iqm(scores: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -100,6 +120,11 @@ def find_runs(paths: list[str]) -> list[tuple[Path, dict]]:
     """``(run_dir, config)`` of every run directory (one with ``eval.csv``) in ``paths``."""
     run_dirs = []
     for path in map(Path, paths):
+        if not path.exists():
+            raise FileNotFoundError(
+                f"{str(path)!r} does not exist (a shell glob that matches nothing is "
+                "passed on as it is): pass existing run directories or folders."
+            )
         if (path / "eval.csv").exists():
             run_dirs.append(path)
         else:
@@ -127,11 +152,49 @@ def method_label(cfg: dict) -> str:
     return _label(cfg)
 
 
+def _cumulative_seconds(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(frames, seconds)`` of one ``scalars/time/<phase>.csv``, resumed segments stitched.
+
+    A resumed process logs again from the batch after its checkpoint, with its clock at
+    zero: the earlier rows from there on (work the interruption lost) are dropped, and the
+    new values are offset by the time at the last row kept, the checkpoint's.
+    """
+    points: dict[int, float] = {}
+    offset, last_frame, last_value = 0.0, -1, 0.0
+    with open(path) as f:
+        for frame_text, value_text in csv.reader(f):
+            frame, value = int(float(frame_text)), float(value_text)
+            if frame <= last_frame or value < last_value:
+                points = {p: v for p, v in points.items() if p < frame}
+                offset = points[max(points)] if points else 0.0
+            points[frame] = offset + value
+            last_frame, last_value = frame, value
+    frames = np.array(sorted(points))
+    return frames, np.array([points[p] for p in frames])
+
+
+def train_minutes(run_dir: str | Path, frames: np.ndarray) -> np.ndarray | None:
+    """Training wall-clock minutes of a run at each of ``frames`` (``TRAIN_PHASES`` summed
+    from its csv logger's ``scalars/time/``); ``None`` for a run without those files."""
+    time_dir = Path(run_dir) / "scalars" / "time"
+    paths = [time_dir / f"{phase}.csv" for phase in TRAIN_PHASES]
+    paths = [path for path in paths if path.exists()]
+    if not paths:
+        return None
+    total = np.zeros(len(frames))
+    for path in paths:
+        logged, seconds = _cumulative_seconds(path)
+        # a phase that has not started yet (sampling before the warm-up ends) took 0 s
+        total += np.interp(frames, logged, seconds, left=0.0)
+    return total / 60.0
+
+
 def load_runs(
     paths: list[str], max_frames: int | None = None
 ) -> dict[tuple[str, str], list[dict]]:
-    """``{(task, method): [{"frames", "returns", "seed", "action_repeat"}, ...]}``, the
-    evaluations up to ``max_frames`` (all when ``None``)."""
+    """``{(task, method): [{"frames", "returns", "minutes", "seed", ...}, ...]}``, the
+    evaluations up to ``max_frames`` (all when ``None``); ``minutes`` is
+    :func:`train_minutes` at those frames (``None`` when the run logged no times)."""
     groups = defaultdict(list)
     for run_dir, cfg in find_runs(paths):
         with open(run_dir / "eval.csv") as f:
@@ -150,6 +213,7 @@ def load_runs(
             {
                 "frames": frames,
                 "returns": np.array([by_frame[f] for f in frames]),
+                "minutes": train_minutes(run_dir, frames),
                 "seed": cfg["seed"],
                 "action_repeat": cfg["env"]["action_repeat"],
                 "dir": str(run_dir),
@@ -158,19 +222,26 @@ def load_runs(
     return dict(groups)
 
 
-def _aligned(runs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """Every run interpolated on the evaluation frames up to the shortest run's end."""
-    end = min(r["frames"][-1] for r in runs)
-    grid = np.unique(np.concatenate([r["frames"] for r in runs]))
+def _aligned(runs: list[dict], x: str = "frames") -> tuple[np.ndarray, np.ndarray]:
+    """Every run interpolated on the evaluation points (``x``: ``"frames"`` or
+    ``"minutes"``) up to the shortest run's end."""
+    end = min(r[x][-1] for r in runs)
+    grid = np.unique(np.concatenate([r[x] for r in runs]))
     grid = grid[grid <= end]
-    return grid, np.stack([np.interp(grid, r["frames"], r["returns"]) for r in runs])
+    return grid, np.stack([np.interp(grid, r[x], r["returns"]) for r in runs])
+
+
+def _median_minutes(runs: list[dict]) -> str:
+    if any(r["minutes"] is None for r in runs):
+        return "—"
+    return f"{np.median([r['minutes'][-1] for r in runs]):.0f}"
 
 
 def _table(groups, reps: int, seed: int) -> str:
     lines = [
         "| task | method | frames | seeds | IQM final return [95% CI] | mean ± std "
-        "| IQM mean over evaluations [95% CI] |",
-        "|---|---|---|---|---|---|---|",
+        "| IQM mean over evaluations [95% CI] | training minutes (median) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for (task, method), runs in sorted(groups.items()):
         grid, scores = _aligned(runs)
@@ -181,7 +252,8 @@ def _table(groups, reps: int, seed: int) -> str:
             f"| {task} | {method} | {int(grid[-1])} | {len(runs)} | "
             f"{iqm(final):.1f} [{low:.1f}, {high:.1f}] | "
             f"{final.mean():.1f} ± {final.std():.1f} | "
-            f"{iqm(average):.1f} [{avg_low:.1f}, {avg_high:.1f}] |"
+            f"{iqm(average):.1f} [{avg_low:.1f}, {avg_high:.1f}] | "
+            f"{_median_minutes(runs)} |"
         )
     return "\n".join(lines)
 
@@ -231,6 +303,12 @@ def main(argv: list[str] | None = None) -> str:
         default=None,
         help="use only the evaluations up to this many frames (compare at equal frames)",
     )
+    parser.add_argument(
+        "--x-axis",
+        choices=("frames", "time"),
+        default="frames",
+        help="returns against frames, or against training wall-clock minutes",
+    )
     args = parser.parse_args(argv)
 
     import matplotlib
@@ -239,6 +317,16 @@ def main(argv: list[str] | None = None) -> str:
     import matplotlib.pyplot as plt
 
     groups = load_runs(args.runs, args.max_frames)
+    x = "minutes" if args.x_axis == "time" else "frames"
+    if x == "minutes":
+        untimed = [
+            r["dir"] for rs in groups.values() for r in rs if r["minutes"] is None
+        ]
+        if untimed:
+            raise ValueError(
+                f"--x-axis time needs each run's scalars/time/ (the csv logger's); "
+                f"{untimed} have none. Plot them by frames (the default)."
+            )
     tasks = sorted({task for task, _ in groups})
     # One colour per method on every panel; two panels a row beyond two tasks.
     methods = sorted({method for _, method in groups})
@@ -255,17 +343,22 @@ def main(argv: list[str] | None = None) -> str:
         for (t, method), runs in sorted(groups.items()):
             if t != task:
                 continue
-            grid, scores = _aligned(runs)
+            grid, scores = _aligned(runs, x)
             low, high = bootstrap_ci([scores], reps=args.reps, seed=args.seed)
             colour = colours[method]
             ax.plot(grid, iqm(scores), color=colour, label=f"{method} (n={len(runs)})")
             ax.fill_between(grid, low, high, color=colour, alpha=0.2)
         ax.set(
             title=task,
-            xlabel="frames (simulator steps)",
+            xlabel=(
+                "frames (simulator steps)"
+                if x == "frames"
+                else "training wall-clock (minutes, without evaluation)"
+            ),
             ylabel="eval return (IQM, 95% CI)",
         )
-        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        if x == "frames":
+            ax.xaxis.set_major_formatter(lambda v, _: f"{v / 1000:g}k")
         ax.legend(fontsize="small" if len(methods) > 6 else None)
     out = Path(args.out)
     command = save_figure(fig, out, "torchrl_vlearn.plot", argv, width=85)
