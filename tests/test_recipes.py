@@ -55,6 +55,16 @@ def make_cfg(recipe: str, tmp_path: Path, *overrides: str):
         )
 
 
+def make_vlearn_loss(tmp_path, *overrides, action_dim=3):
+    """The vlearn recipe's loss module and target updater for a 4-D observation."""
+    from torchrl.data import Bounded
+
+    cfg = make_cfg("vlearn", tmp_path, *overrides)
+    spec = Bounded(-1.0, 1.0, shape=(action_dim,))
+    agent = vlearn_train.make_agent(cfg, 4, spec)
+    return agent.loss_module, agent.target_updater
+
+
 def read_scalar(run_dir: Path, name: str) -> list[tuple[int, float]]:
     with open(run_dir / "scalars" / f"{name}.csv") as f:
         return [(int(step), float(value)) for step, value in csv.reader(f)]
@@ -704,23 +714,15 @@ class TestCriticUpdates:
 
 
 class TestEntropyControl:
-    @staticmethod
-    def make_loss(tmp_path, *overrides, action_dim=3):
-        from torchrl.data import Bounded
-
-        cfg = make_cfg("vlearn", tmp_path, *overrides)
-        spec = Bounded(-1.0, 1.0, shape=(action_dim,))
-        agent = vlearn_train.make_agent(cfg, 4, spec)
-        return agent.loss_module, agent.target_updater
 
     def test_off_by_default(self, tmp_path):
-        loss, _ = self.make_loss(tmp_path)
+        loss, _ = make_vlearn_loss(tmp_path)
         assert loss.projection.projection.entropy_control is None
 
     def test_bounds_are_per_action_dimension_and_start_at_the_initial_policy(
         self, tmp_path
     ):
-        loss, _ = self.make_loss(
+        loss, _ = make_vlearn_loss(
             tmp_path,
             "projection.entropy.enabled=true",
             "projection.entropy.target=-0.5",
@@ -733,7 +735,7 @@ class TestEntropyControl:
         assert control.initial == pytest.approx(3 * per_dim)
 
     def test_each_joint_update_advances_the_schedule(self, tmp_path):
-        loss, updater = self.make_loss(tmp_path, "projection.entropy.enabled=true")
+        loss, updater = make_vlearn_loss(tmp_path, "projection.entropy.enabled=true")
         for _ in range(3):
             updater.step()
         assert int(loss.projection.projection.entropy_step) == 3
@@ -754,3 +756,23 @@ class TestEntropyControl:
         assert entropy  # cartpole: one action dimension
         for _, value in entropy:
             assert value == pytest.approx(-1.0, abs=1e-4)
+
+
+class TestTrustRegionBounds:
+
+    def test_trust_region_bounds_bind_the_whole_distance_by_default(self, tmp_path):
+        loss, _ = make_vlearn_loss(tmp_path, action_dim=3)
+        proj = loss.projection.projection
+        assert (proj.mean_bound, proj.cov_bound) == (0.05, 0.005)
+
+    def test_trust_region_bounds_per_action_dimension_scale_with_it(self, tmp_path):
+        loss, _ = make_vlearn_loss(
+            tmp_path, "projection.bounds_per_action_dim=true", action_dim=3
+        )
+        proj = loss.projection.projection
+        assert proj.mean_bound == pytest.approx(0.15)
+        assert proj.cov_bound == pytest.approx(0.015)
+
+    def test_bounds_per_action_dim_must_be_a_boolean(self, tmp_path):
+        with pytest.raises(ValueError, match="projection.bounds_per_action_dim=1"):
+            make_vlearn_loss(tmp_path, "projection.bounds_per_action_dim=1")

@@ -127,6 +127,24 @@ def make_entropy_control(cfg: DictConfig, action_dim: int) -> EntropyControl | N
     )
 
 
+def _bounds_per_action_dim(p: DictConfig) -> bool:
+    """``projection.bounds_per_action_dim``: the bounds are per action dimension.
+
+    The KL, W2 and Frobenius distances of a diagonal Gaussian are sums over the action
+    dimensions, so a fixed bound allows each dimension a smaller step the more dimensions
+    there are (a 38-D dog moves each one 6x less than a 6-D walker). Per-dimension bounds,
+    multiplied by the action dimension, keep the step per dimension the same.
+    """
+    per_dim = p.get("bounds_per_action_dim", False)
+    if not isinstance(per_dim, bool):
+        raise ValueError(
+            f"projection.bounds_per_action_dim={per_dim!r}: expected true (mean_bound "
+            "and cov_bound are per action dimension, multiplied by it) or false (they "
+            "bound the whole distance)."
+        )
+    return per_dim
+
+
 def make_loss_module(
     cfg: DictConfig, actor, value, action_dim: int
 ) -> tuple[VLearnLoss, TargetUpdater]:
@@ -134,10 +152,11 @@ def make_loss_module(
     p, lc = cfg.projection, cfg.loss
     projection = None
     if p.kind != "none":
+        scale = action_dim if _bounds_per_action_dim(p) else 1
         projection = TRPLProjection(
             p.kind,
-            p.mean_bound,
-            p.cov_bound,
+            p.mean_bound * scale,
+            p.cov_bound * scale,
             cov_type="diag",
             entropy_control=make_entropy_control(cfg, action_dim),
         )

@@ -32,5 +32,6 @@ projection:
   kind: kl
   mean_bound: 0.05
   cov_bound: 5.0e-3
+  bounds_per_action_dim: false
   entropy:
     enabled: false
