@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 import torch
@@ -446,6 +447,45 @@ class TestPlot:
 
         with pytest.raises(FileNotFoundError, match="does not exist.*shell glob"):
             plot.main([str(tmp_path / "sac_*"), "--out", str(tmp_path / "c.png")])
+
+    @settings(max_examples=50, deadline=None)
+    @given(
+        x=st.lists(
+            st.lists(st.integers(0, 5), min_size=1, max_size=5), min_size=1, max_size=3
+        ),
+        y_seed=st.integers(0, 2**31 - 1),
+    )
+    def test_probability_of_improvement_is_complementary(self, x, y_seed):
+        from torchrl_vlearn import plot
+
+        rng = np.random.default_rng(y_seed)
+        xs = [np.array(task, float) for task in x]
+        ys = [rng.integers(0, 6, size=rng.integers(1, 6)).astype(float) for _ in x]
+        forward = plot.probability_of_improvement(xs, ys, reps=20)[0]
+        backward = plot.probability_of_improvement(ys, xs, reps=20)[0]
+        assert forward + backward == pytest.approx(1.0)
+        assert plot.probability_of_improvement(xs, xs, reps=20)[0] == pytest.approx(0.5)
+
+    def test_compare_adds_the_probability_of_improvement(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)  # every Vlearn run is 50 above every V-trace run
+        table = plot.main(
+            [str(tmp_path), "--out", str(tmp_path / "c.png"), "--reps", "100"]
+            + ["--compare", "vlearn", "vlearn-vtrace"]
+        )
+        assert "| cartpole-swingup | 4 vs 4 | 1.00 [1.00, 1.00] |" in table
+        assert "| all 1 tasks | | 1.00 [1.00, 1.00] |" in table
+
+    def test_compare_names_the_methods_there_are(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        with pytest.raises(ValueError, match=r"--compare vlearn sac.*'vlearn-vtrace'"):
+            plot.main(
+                [str(tmp_path), "--out", str(tmp_path / "c.png")]
+                + ["--compare", "vlearn", "sac"]
+            )
 
     def test_max_frames_below_every_evaluation_is_an_error(self, tmp_path):
         from torchrl_vlearn import plot

@@ -14,7 +14,8 @@ each run's mean over its evaluations (the area under its curve per frame, less n
 final evaluation: the measure to compare single-seed sweep points by) and the training time
 to the last frame. ``--max-frames`` cuts every run at one frame budget, so longer runs compare
 with shorter ones at equal frames; ``--x-axis time`` plots the returns against training
-wall-clock minutes instead of frames (returns per hour, not per frame).
+wall-clock minutes instead of frames (returns per hour, not per frame). ``--compare A B``
+adds rliable's probability of improvement P(A > B) per task and over the tasks both ran.
 
 Training time is what the csv logger's ``scalars/time/`` records for the phases that make up
 training (collecting, writing and sampling the replay buffer, the updates), summed; evaluation
@@ -58,6 +59,7 @@ __all__ = [
     "load_runs",
     "main",
     "method_label",
+    "probability_of_improvement",
     "train_minutes",
 ]
 
@@ -258,6 +260,93 @@ def _table(groups, reps: int, seed: int) -> str:
     return "\n".join(lines)
 
 
+def probability_of_improvement(
+    x: list[np.ndarray], y: list[np.ndarray], *, reps: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    r"""P(X > Y): how likely a run of method X beats a run of method Y on a random task of
+    the list, with a 95% stratified-bootstrap CI, as rliable defines it.
+
+    .. math::
+        P(X > Y) = \frac{1}{T} \sum_t \frac{1}{n_t m_t} \sum_{i, j}
+            \big([x_{t,i} > y_{t,j}] + \tfrac12 [x_{t,i} = y_{t,j}]\big)
+
+    Args:
+        x, y: one array of run scores per task (the same tasks, in the same order).
+
+    Returns:
+        ``(estimate, low, high)``.
+    """
+    if len(x) != len(y) or not x:
+        raise ValueError(
+            f"need the same tasks for both methods, got {len(x)} and {len(y)}"
+        )
+
+    def statistic(xs, ys):
+        per_task = [
+            (
+                (a[..., :, None] > b[..., None, :])
+                + 0.5 * (a[..., :, None] == b[..., None, :])
+            ).mean(axis=(-1, -2))
+            for a, b in zip(xs, ys)
+        ]
+        return np.mean(per_task, axis=0)
+
+    rng = np.random.default_rng(seed)
+
+    def resample(scores):
+        scores = np.asarray(scores, dtype=float)
+        return scores[rng.integers(0, len(scores), size=(reps, len(scores)))]
+
+    stats = statistic([resample(a) for a in x], [resample(b) for b in y])
+    low, high = np.quantile(stats, [0.025, 0.975])
+    estimate = statistic(
+        [np.asarray(a, float) for a in x], [np.asarray(b, float) for b in y]
+    )
+    return float(estimate), float(low), float(high)
+
+
+def _comparison(groups, better: str, worse: str, reps: int, seed: int) -> str:
+    """Markdown: P(better > worse) per task and over the tasks both methods ran."""
+    tasks = sorted(t for t, m in groups if m == better and (t, worse) in groups)
+    if not tasks:
+        methods = sorted({m for _, m in groups})
+        raise ValueError(
+            f"--compare {better} {worse}: no task has runs of both; the methods here are "
+            f"{methods}."
+        )
+    lines = [
+        f"P({better} > {worse}): the chance that a run of the first beats a run of the "
+        "second (0.5: no difference), 95% stratified-bootstrap CI.",
+        "",
+        "| task | runs | by final return | by mean over evaluations |",
+        "|---|---|---|---|",
+    ]
+    scores = {"final": ([], []), "average": ([], [])}
+    for task in tasks:
+        row = []
+        sizes = []
+        for method, index in ((better, 0), (worse, 1)):
+            runs = groups[(task, method)]
+            _, curves = _aligned(runs)
+            scores["final"][index].append(curves[:, -1])
+            scores["average"][index].append(curves.mean(axis=1))
+            sizes.append(str(len(runs)))
+        for kind in ("final", "average"):
+            est, low, high = probability_of_improvement(
+                [scores[kind][0][-1]], [scores[kind][1][-1]], reps=reps, seed=seed
+            )
+            row.append(f"{est:.2f} [{low:.2f}, {high:.2f}]")
+        lines.append(f"| {task} | {' vs '.join(sizes)} | {row[0]} | {row[1]} |")
+    overall = [
+        "{:.2f} [{:.2f}, {:.2f}]".format(
+            *probability_of_improvement(*scores[kind], reps=reps, seed=seed)
+        )
+        for kind in ("final", "average")
+    ]
+    lines.append(f"| all {len(tasks)} tasks | | {overall[0]} | {overall[1]} |")
+    return "\n".join(lines)
+
+
 _TITLE_LINES = 4
 
 
@@ -309,6 +398,13 @@ def main(argv: list[str] | None = None) -> str:
         default="frames",
         help="returns against frames, or against training wall-clock minutes",
     )
+    parser.add_argument(
+        "--compare",
+        nargs=2,
+        metavar=("METHOD", "BASELINE"),
+        default=None,
+        help="add P(METHOD > BASELINE) per task and over the tasks to the table",
+    )
     args = parser.parse_args(argv)
 
     import matplotlib
@@ -317,6 +413,11 @@ def main(argv: list[str] | None = None) -> str:
     import matplotlib.pyplot as plt
 
     groups = load_runs(args.runs, args.max_frames)
+    comparison = (
+        _comparison(groups, *args.compare, args.reps, args.seed)
+        if args.compare
+        else None
+    )
     x = "minutes" if args.x_axis == "time" else "frames"
     if x == "minutes":
         untimed = [
@@ -364,6 +465,8 @@ def main(argv: list[str] | None = None) -> str:
     command = save_figure(fig, out, "torchrl_vlearn.plot", argv, width=85)
 
     table = f"Made by `{command}`.\n\n{_table(groups, args.reps, args.seed)}\n"
+    if comparison:
+        table += f"\n{comparison}\n"
     table_path = Path(args.table) if args.table else out.with_suffix(".md")
     table_path.write_text(table)
     print(table)
