@@ -139,6 +139,36 @@ class TestSmoke:
         for p, p0 in zip(agent.actor.parameters(), init_actor):
             assert not torch.equal(p.detach(), p0)
 
+    def test_compiled_update_trains_as_the_eager_one(self, tmp_path, monkeypatch):
+        """``compile.enabled=true``: the same losses, update batch by update batch (about a
+        minute of compiling on CPU)."""
+        compiled_fns = []
+        compile_ = torch.compile
+
+        def recording_compile(fn, **kwargs):
+            compiled_fns.append(fn.__name__)
+            return compile_(fn, **kwargs)
+
+        monkeypatch.setattr(torch, "compile", recording_compile)
+        runs = {}
+        for compiled in (False, True):
+            cfg = make_cfg(
+                "vlearn",
+                tmp_path / str(compiled),
+                f"compile.enabled={compiled}",
+                "collector.total_frames=600",
+            )
+            runs[compiled] = Path(common.train(cfg, vlearn_train.make_agent)["run_dir"])
+        assert compiled_fns == ["update"]  # only the compiled run compiled, its update
+        for key in ("loss_critic", "loss_actor", "loss_trust_region"):
+            eager, compiled = (
+                read_scalar(runs[c], f"train/{key}") for c in (False, True)
+            )
+            assert len(eager) == len(compiled) == 2, key
+            np.testing.assert_allclose(
+                [v for _, v in compiled], [v for _, v in eager], rtol=1e-4, atol=1e-7
+            )
+
 
 class TestWarmup:
     def test_warmup_transitions_carry_uniform_log_density(self, tmp_path):
