@@ -6,8 +6,9 @@ defaults:
   - paper
 network:
   # SimBa-style inputs and body: running observation normalisation, a residual
-  # LayerNorm block. Width 128 with a 4x inner layer costs about what the paper's
-  # 256x256 MLP costs per update on CPU.
+  # LayerNorm block of width 128 (inner 512). It costs about what the paper's 256x256
+  # MLP costs on dog-stand's 223-D observations, 1.4-1.5x on walker-walk's 24-D ones
+  # (training minutes per 100k frames, docs/RESULTS.md).
   observation_norm: true
   architecture: residual
   hidden_sizes: [128]
