@@ -504,8 +504,8 @@ class TestPlot:
             [str(tmp_path), "--out", str(tmp_path / "c.png"), "--reps", "100"]
             + ["--compare", "vlearn", "vlearn-vtrace"]
         )
-        assert "| cartpole-swingup | 4 vs 4 | 1.00 [1.00, 1.00] |" in table
-        assert "| all 1 tasks | | 1.00 [1.00, 1.00] |" in table
+        assert "| cartpole-swingup | 4 vs 4 | 2000 | 1.00 [1.00, 1.00] |" in table
+        assert "| all 1 tasks | | | 1.00 [1.00, 1.00] |" in table
 
     def test_compare_names_the_methods_there_are(self, tmp_path):
         from torchrl_vlearn import plot

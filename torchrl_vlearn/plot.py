@@ -305,45 +305,45 @@ def probability_of_improvement(
     return float(estimate), float(low), float(high)
 
 
-def _comparison(groups, better: str, worse: str, reps: int, seed: int) -> str:
-    """Markdown: P(better > worse) per task and over the tasks both methods ran."""
-    tasks = sorted(t for t, m in groups if m == better and (t, worse) in groups)
+def _comparison(groups, method: str, baseline: str, reps: int, seed: int) -> str:
+    """Markdown: P(method > baseline) per task and over the tasks both ran, each task's
+    runs cut at the frames all of them reached."""
+    tasks = sorted(t for t, m in groups if m == method and (t, baseline) in groups)
     if not tasks:
         methods = sorted({m for _, m in groups})
         raise ValueError(
-            f"--compare {better} {worse}: no task has runs of both; the methods here are "
-            f"{methods}."
+            f"--compare {method} {baseline}: no task has runs of both; the methods here "
+            f"are {methods}."
         )
     lines = [
-        f"P({better} > {worse}): the chance that a run of the first beats a run of the "
-        "second (0.5: no difference), 95% stratified-bootstrap CI.",
+        f"P({method} > {baseline}): the chance that a run of the first beats a run of "
+        "the second (0.5: no difference), 95% stratified-bootstrap CI.",
         "",
-        "| task | runs | by final return | by mean over evaluations |",
-        "|---|---|---|---|",
+        "| task | runs | frames | by final return | by mean over evaluations |",
+        "|---|---|---|---|---|",
     ]
     scores = {"final": ([], []), "average": ([], [])}
     for task in tasks:
+        ours, theirs = groups[(task, method)], groups[(task, baseline)]
+        grid, curves = _aligned(ours + theirs)
         row = []
-        sizes = []
-        for method, index in ((better, 0), (worse, 1)):
-            runs = groups[(task, method)]
-            _, curves = _aligned(runs)
-            scores["final"][index].append(curves[:, -1])
-            scores["average"][index].append(curves.mean(axis=1))
-            sizes.append(str(len(runs)))
-        for kind in ("final", "average"):
-            est, low, high = probability_of_improvement(
-                [scores[kind][0][-1]], [scores[kind][1][-1]], reps=reps, seed=seed
-            )
+        for kind, per_run in (("final", curves[:, -1]), ("average", curves.mean(1))):
+            a, b = per_run[: len(ours)], per_run[len(ours) :]
+            scores[kind][0].append(a)
+            scores[kind][1].append(b)
+            est, low, high = probability_of_improvement([a], [b], reps=reps, seed=seed)
             row.append(f"{est:.2f} [{low:.2f}, {high:.2f}]")
-        lines.append(f"| {task} | {' vs '.join(sizes)} | {row[0]} | {row[1]} |")
+        lines.append(
+            f"| {task} | {len(ours)} vs {len(theirs)} | {int(grid[-1])} | "
+            f"{row[0]} | {row[1]} |"
+        )
     overall = [
         "{:.2f} [{:.2f}, {:.2f}]".format(
             *probability_of_improvement(*scores[kind], reps=reps, seed=seed)
         )
         for kind in ("final", "average")
     ]
-    lines.append(f"| all {len(tasks)} tasks | | {overall[0]} | {overall[1]} |")
+    lines.append(f"| all {len(tasks)} tasks | | | {overall[0]} | {overall[1]} |")
     return "\n".join(lines)
 
 
