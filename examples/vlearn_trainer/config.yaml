@@ -88,6 +88,7 @@ collector:
   total_frames: 1_000_000        # simulator steps
   frames_per_batch: 1000         # frames per collected batch
   init_random_frames: 10_000     # uniform random actions before learning (SPEC §4)
+  auto_register_policy_transforms: false  # a feed-forward actor needs no InitTracker
 
 replay_buffer:
   storage:

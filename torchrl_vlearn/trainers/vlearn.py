@@ -149,7 +149,8 @@ class VLearnTrainer(Trainer):
         VLearnLoss(...)
         >>> trainer = VLearnTrainer(
         ...     collector=Collector(env, actor, frames_per_batch=50, total_frames=150,
-        ...                         init_random_frames=50),
+        ...                         init_random_frames=50,
+        ...                         auto_register_policy_transforms=False),
         ...     total_frames=150, loss_module=loss,
         ...     optimizer=torch.optim.Adam(loss.parameters(), lr=3e-4),
         ...     replay_buffer=TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=32),
