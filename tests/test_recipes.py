@@ -507,6 +507,18 @@ class TestPlot:
         assert "| cartpole-swingup | 4 vs 4 | 2000 | 1.00 [1.00, 1.00] |" in table
         assert "| all 1 tasks | | | 1.00 [1.00, 1.00] |" in table
 
+    def test_compare_is_repeatable(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        table = plot.main(
+            [str(tmp_path), "--out", str(tmp_path / "c.png"), "--reps", "100"]
+            + ["--compare", "vlearn", "vlearn-vtrace"]
+            + ["--compare", "vlearn-vtrace", "vlearn"]
+        )
+        assert "P(vlearn > vlearn-vtrace)" in table
+        assert "| cartpole-swingup | 4 vs 4 | 2000 | 0.00 [0.00, 0.00] |" in table
+
     def test_compare_names_the_methods_there_are(self, tmp_path):
         from torchrl_vlearn import plot
 

@@ -14,7 +14,7 @@ each run's mean over its evaluations (the area under its curve per frame, less n
 final evaluation: the measure to compare single-seed sweep points by) and the training time
 to the last frame. ``--max-frames`` cuts every run at one frame budget, so longer runs compare
 with shorter ones at equal frames; ``--x-axis time`` plots the returns against training
-wall-clock minutes instead of frames (returns per hour, not per frame). ``--compare A B``
+wall-clock minutes instead of frames (returns per hour, not per frame). ``--compare A B`` (repeatable)
 adds rliable's probability of improvement P(A > B) per task and over the tasks both ran.
 
 Training time is what the csv logger's ``scalars/time/`` records for the phases that make up
@@ -401,9 +401,11 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument(
         "--compare",
         nargs=2,
+        action="append",
         metavar=("METHOD", "BASELINE"),
-        default=None,
-        help="add P(METHOD > BASELINE) per task and over the tasks to the table",
+        default=[],
+        help="add P(METHOD > BASELINE) per task and over the tasks to the table "
+        "(repeatable)",
     )
     args = parser.parse_args(argv)
 
@@ -413,11 +415,9 @@ def main(argv: list[str] | None = None) -> str:
     import matplotlib.pyplot as plt
 
     groups = load_runs(args.runs, args.max_frames)
-    comparison = (
-        _comparison(groups, *args.compare, args.reps, args.seed)
-        if args.compare
-        else None
-    )
+    comparisons = [
+        _comparison(groups, *pair, args.reps, args.seed) for pair in args.compare
+    ]
     x = "minutes" if args.x_axis == "time" else "frames"
     if x == "minutes":
         untimed = [
@@ -465,7 +465,7 @@ def main(argv: list[str] | None = None) -> str:
     command = save_figure(fig, out, "torchrl_vlearn.plot", argv, width=85)
 
     table = f"Made by `{command}`.\n\n{_table(groups, args.reps, args.seed)}\n"
-    if comparison:
+    for comparison in comparisons:
         table += f"\n{comparison}\n"
     table_path = Path(args.table) if args.table else out.with_suffix(".md")
     table_path.write_text(table)
