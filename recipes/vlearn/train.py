@@ -131,9 +131,10 @@ def _bounds_per_action_dim(p: DictConfig) -> bool:
     """``projection.bounds_per_action_dim``: the bounds are per action dimension.
 
     The KL, W2 and Frobenius distances of a diagonal Gaussian are sums over the action
-    dimensions, so a fixed bound allows each dimension a smaller step the more dimensions
-    there are (a 38-D dog moves each one 6x less than a 6-D walker). Per-dimension bounds,
-    multiplied by the action dimension, keep the step per dimension the same.
+    dimensions, so a fixed bound leaves each dimension less of it the more dimensions
+    there are: a 38-D dog gets about 6x less per dimension than a 6-D walker, a mean step
+    (in standard deviations) about 2.5x smaller. Per-dimension bounds, multiplied by the
+    action dimension, keep the budget per dimension the same.
     """
     per_dim = p.get("bounds_per_action_dim", False)
     if not isinstance(per_dim, bool):
