@@ -454,6 +454,7 @@ class TestPresets:
         "projection.kind": "kl",
         "projection.mean_bound": 0.05,
         "projection.cov_bound": 5.0e-3,
+        "projection.bounds_per_action_dim": False,
         "optim.batch_size": 256,
         "optim.utd_ratio": 1.0,
     }
