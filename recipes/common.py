@@ -232,6 +232,14 @@ def fill_warmup_log_prob(
 # ====================================================================================
 
 
+def require_bool(name: str, value, meaning: str) -> bool:
+    """``value`` of the boolean option ``name``, or an error naming it and ``meaning``
+    (what true and false do): hydra reads ``1`` or ``maybe`` as an int or a string."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name}={value!r}: expected {meaning}.")
+    return value
+
+
 def _mlp(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequential:
     if net_cfg.activation not in _ACTIVATIONS:
         raise ValueError(
@@ -315,12 +323,12 @@ def make_actor(net_cfg: DictConfig, obs_dim: int, action_spec) -> ProbabilisticA
         "scale_mapping": f"biased_softplus_{net_cfg.default_policy_scale}",
         "scale_lb": net_cfg.scale_lb,
     }
-    state_dependent = net_cfg.get("state_dependent_std", True)
-    if not isinstance(state_dependent, bool):
-        raise ValueError(
-            f"network.state_dependent_std={state_dependent!r}: expected true (the "
-            "actor outputs the std) or false (one learned std per action dimension)."
-        )
+    state_dependent = require_bool(
+        "network.state_dependent_std",
+        net_cfg.get("state_dependent_std", True),
+        "true (the actor outputs the std) or false (one learned std per action "
+        "dimension)",
+    )
     if state_dependent:
         out_dim, to_loc_scale = 2 * act_dim, NormalParamExtractor(**scale)
     else:  # the network outputs the mean; one learned std per dimension (PPO's choice)

@@ -22,7 +22,14 @@ from torchrl.objectives import SoftUpdate
 from torchrl_vlearn.modules import EntropyControl, gaussian_entropy, TRPLProjection
 from torchrl_vlearn.objectives import VLearnLoss
 
-from recipes.common import Agent, make_actor, make_critic, OptimizerGroup, train
+from recipes.common import (
+    Agent,
+    make_actor,
+    make_critic,
+    OptimizerGroup,
+    require_bool,
+    train,
+)
 
 
 class TargetUpdater(SoftUpdate):
@@ -136,14 +143,12 @@ def _bounds_per_action_dim(p: DictConfig) -> bool:
     (in standard deviations) about 2.5x smaller. Per-dimension bounds, multiplied by the
     action dimension, keep the budget per dimension the same.
     """
-    per_dim = p.get("bounds_per_action_dim", False)
-    if not isinstance(per_dim, bool):
-        raise ValueError(
-            f"projection.bounds_per_action_dim={per_dim!r}: expected true (mean_bound "
-            "and cov_bound are per action dimension, multiplied by it) or false (they "
-            "bound the whole distance)."
-        )
-    return per_dim
+    return require_bool(
+        "projection.bounds_per_action_dim",
+        p.get("bounds_per_action_dim", False),
+        "true (mean_bound and cov_bound are per action dimension, multiplied by it) or "
+        "false (they bound the whole distance)",
+    )
 
 
 def make_loss_module(
