@@ -2,7 +2,8 @@
 
 Runs the recipes one after another (or ``--jobs`` at a time) for a fixed frame budget and
 several seeds, each into ``<results>/<algo>_<task>_s<seed>/``. A finished run (its
-``DONE`` marker exists) is skipped; an interrupted one resumes from its checkpoint. Then
+``DONE`` marker exists) is skipped; an interrupted one resumes exactly from its checkpoint
+(which keeps the replay buffer's filled rows). Then
 the plot command aggregates the results directory (IQM curves with 95% bootstrap bands and
 a markdown table)::
 
@@ -75,6 +76,9 @@ def run_command(
         f"collector.total_frames={args.frames}",
         f"logger.run_dir={run_dir}",
         f"checkpoint.every_frames={args.checkpoint_every}",
+        # An interrupted run resumes exactly, not from an empty buffer (the checkpoint
+        # keeps the filled rows only: ~115 MB for dog-stand at 100k frames).
+        "checkpoint.replay_buffer=true",
         # SPEC §4: 10k warm-up transitions, whatever the action repeat.
         f"collector.init_random_frames={args.warmup_transitions * args.action_repeat}",
         *extra,

@@ -89,6 +89,8 @@ __all__ = [
     "make_environment",
     "make_logger",
     "make_replay_buffer",
+    "replay_buffer_state",
+    "load_replay_buffer_state",
     "save_checkpoint",
     "train",
 ]
@@ -441,6 +443,48 @@ def make_replay_buffer(rb_cfg: DictConfig, *, batch_size: int, device: str):
             priority_key="td_error",
         )
     return TensorDictReplayBuffer(storage=storage, batch_size=batch_size)
+
+
+def replay_buffer_state(replay_buffer) -> dict:
+    """The buffer's ``state_dict`` with only its filled rows of storage.
+
+    A ``LazyTensorStorage``'s own state is its whole preallocated capacity (a 1M-transition
+    buffer for dog-stand is gigabytes after a thousand transitions); the rows beyond its
+    length hold nothing a resume needs. Sampler (PER priorities), writer cursor and counters
+    are kept as they are, so :func:`load_replay_buffer_state` restores the buffer exactly.
+    """
+    state = replay_buffer.state_dict()
+    storage = replay_buffer.storage
+    filled = len(storage)
+    state["_storage"] = {
+        "filled_rows": storage[:filled].clone() if filled else None,
+        "_len": filled,
+    }
+    return state
+
+
+def load_replay_buffer_state(replay_buffer, state: dict) -> None:
+    """Inverse of :func:`replay_buffer_state`, into a freshly built buffer."""
+    if (
+        "filled_rows" not in state["_storage"]
+    ):  # a whole-capacity state (older checkpoints)
+        replay_buffer.load_state_dict(state)
+        return
+    rows = state["_storage"]["filled_rows"]
+    if rows is not None:
+        capacity = replay_buffer.storage.max_size
+        if rows.shape[0] > capacity:
+            raise CheckpointError(
+                f"the checkpoint's replay buffer holds {rows.shape[0]} transitions, more "
+                f"than this run's replay_buffer.size={capacity}; resume with "
+                f"replay_buffer.size>={rows.shape[0]}."
+            )
+        replay_buffer.storage.set(torch.arange(rows.shape[0]), rows)
+    # The rest (writer cursor, sampler trees, counters) through TorchRL's own loader, with
+    # the storage's state as it now is.
+    replay_buffer.load_state_dict(
+        {**state, "_storage": replay_buffer.storage.state_dict()}
+    )
 
 
 def make_logger(
@@ -803,7 +847,7 @@ def _restore(agent: Agent, replay_buffer, state: dict, path, obs_norm=None) -> C
     if state.get("target_updater") is not None:
         agent.target_updater.load_state_dict(state["target_updater"])
     if state.get("replay_buffer") is not None:
-        replay_buffer.load_state_dict(state["replay_buffer"])
+        load_replay_buffer_state(replay_buffer, state["replay_buffer"])
     _set_rng_state(state["rng"])
     c = state["counters"]
     return Counters(
@@ -832,7 +876,7 @@ def _checkpoint_state(
         "optimizers": {g.name: g.optimizer.state_dict() for g in agent.groups},
         "target_updater": agent.target_updater.state_dict(),
         "replay_buffer": (
-            replay_buffer.state_dict() if cfg.checkpoint.replay_buffer else None
+            replay_buffer_state(replay_buffer) if cfg.checkpoint.replay_buffer else None
         ),
         "counters": {
             "frames": counters.frames,

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,6 +95,9 @@ class TestBenchmarkScripts:
         assert (run_dir / "DONE").exists()
         rows = (run_dir / "eval.csv").read_text().splitlines()
         assert rows[-1].startswith("600,")
+        # Its checkpoint keeps the replay buffer, so an interrupted run resumes exactly.
+        state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+        assert state["replay_buffer"]["_storage"]["_len"] == 600 // 2  # action repeat 2
         # A second call finds the run finished and does not run it again.
         out = subprocess.run(
             [sys.executable, *args],

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+import pickle
 import signal
 import subprocess
 import sys
@@ -177,7 +178,7 @@ class TestWarmup:
             tmp_path / "vlearn" / "checkpoints" / "last.pt", weights_only=False
         )
         rb = common.make_replay_buffer(cfg.replay_buffer, batch_size=8, device="cpu")
-        rb.load_state_dict(state["replay_buffer"])
+        common.load_replay_buffer_state(rb, state["replay_buffer"])
         data = rb[:200]  # 800 frames / 4 = 200 transitions, the first 100 uniform
         log_prob = data["action_log_prob"]
         expected = -math.log(2.0)  # cartpole: one action dim in [-1, 1]
@@ -260,6 +261,60 @@ class TestCheckpoint:
         frames = [step for step, _ in read_scalar(run_dir, "train/frames")]
         resumed = list(range(saved + 200, 4001, 200))
         assert frames[-len(resumed) :] == resumed
+
+    @pytest.mark.parametrize("prioritized", [False, True])
+    def test_checkpointed_buffer_holds_only_its_rows_and_restores_exactly(
+        self, prioritized
+    ):
+        cfg = make_cfg(
+            "vlearn", Path("/tmp"), f"replay_buffer.prioritized={prioritized}"
+        )
+        rb_cfg = cfg.replay_buffer
+        rb = common.make_replay_buffer(rb_cfg, batch_size=8, device="cpu")
+        rb.extend(TensorDict({"obs": torch.randn(300, 50)}, [300]))
+        if prioritized:
+            some = torch.arange(0, 300, 7)
+            rb.update_priority(some, torch.rand(len(some)) * 5)
+        state = common.replay_buffer_state(rb)
+        assert state["_storage"]["filled_rows"].shape == (300,)
+        # A 1M-row buffer's own state_dict is its whole capacity (200 MB for these rows).
+        size = len(pickle.dumps(state["_storage"]))
+        assert size < 300 * 50 * 4 * 2, size
+
+        restored = common.make_replay_buffer(rb_cfg, batch_size=8, device="cpu")
+        common.load_replay_buffer_state(restored, state)
+        assert len(restored) == 300
+        torch.testing.assert_close(restored[:]["obs"], rb[:]["obs"])
+        assert restored.state_dict()["_writer"] == rb.state_dict()["_writer"]
+        # Same sampling distribution: with the same RNG the same indices come out
+        # (TorchRL's prioritized sampler draws from numpy's global RNG on the CPU).
+        infos = []
+        for buffer in (rb, restored):
+            torch.manual_seed(3)
+            np.random.seed(3)
+            infos.append(buffer.sample(return_info=True)[1])
+        info, restored_info = infos
+        torch.testing.assert_close(restored_info["index"], info["index"])
+        if prioritized:
+            torch.testing.assert_close(
+                restored_info["priority_weight"], info["priority_weight"]
+            )
+        # Writing goes on at the saved cursor.
+        for buffer in (rb, restored):
+            buffer.extend(TensorDict({"obs": torch.ones(2, 50)}, [2]))
+        assert len(restored) == 302
+        torch.testing.assert_close(restored[:]["obs"], rb[:]["obs"])
+
+    def test_buffer_larger_than_the_resumed_runs_capacity_is_named(self):
+        cfg = make_cfg("vlearn", Path("/tmp")).replay_buffer
+        rb = common.make_replay_buffer(cfg, batch_size=8, device="cpu")
+        rb.extend(TensorDict({"obs": torch.randn(20, 2)}, [20]))
+        small = make_cfg("vlearn", Path("/tmp"), "replay_buffer.size=10").replay_buffer
+        with pytest.raises(CheckpointError, match="replay_buffer.size>=20"):
+            common.load_replay_buffer_state(
+                common.make_replay_buffer(small, batch_size=8, device="cpu"),
+                common.replay_buffer_state(rb),
+            )
 
     def test_corrupt_checkpoint_gives_clear_error(self, tmp_path):
         cfg = make_cfg("sac", tmp_path, "collector.total_frames=400")
@@ -395,7 +450,7 @@ class TestNetworkOptions:
             tmp_path / recipe / "checkpoints" / "last.pt", weights_only=False
         )
         rb = common.make_replay_buffer(cfg.replay_buffer, batch_size=8, device="cpu")
-        rb.load_state_dict(state["replay_buffer"])
+        common.load_replay_buffer_state(rb, state["replay_buffer"])
         stored = rb[:200]["observation"].double()  # every transition of the run
         stats = state["observation_norm"]
         # The statistics are those of the raw stored observations: the buffer was

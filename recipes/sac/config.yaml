@@ -71,7 +71,7 @@ eval:
 
 checkpoint:
   every_frames: 50000    # write run_dir/checkpoints/last.pt every this many frames, and at the end
-  replay_buffer: false   # include the replay buffer (exact resume; large for big buffers)
+  replay_buffer: false   # include the replay buffer's filled rows (exact resume; ~2.3 kB per dog-stand transition)
 
 logger:
   backend: csv          # csv | wandb | tensorboard | none
