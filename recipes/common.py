@@ -1085,6 +1085,15 @@ def train(
         return sample
 
     learning_starts = max(cfg.collector.init_random_frames, cfg.optim.batch_size * ar)
+    if resume_state and len(replay_buffer) == 0:
+        # Saved with checkpoint.replay_buffer=false: updating at once would fit the first
+        # few hundred fresh transitions hundreds of times over. Refill a warm-up's worth.
+        print(
+            f"Resumed without a replay buffer (saved with checkpoint.replay_buffer=false): "
+            f"collecting {learning_starts} frames with the current policy before the next "
+            f"update. Save with checkpoint.replay_buffer=true for an exact resume."
+        )
+        learning_starts += frames
 
     pbar = tqdm.tqdm(
         total=total_frames,

@@ -316,6 +316,22 @@ class TestCheckpoint:
                 common.replay_buffer_state(rb),
             )
 
+    def test_resume_without_buffer_refills_a_warmup_before_updating(
+        self, tmp_path, capsys
+    ):
+        first = vlearn_train.main(make_cfg("vlearn", tmp_path))  # 800 frames, no buffer
+        assert first["updates"] == 150
+        ckpt = tmp_path / "vlearn" / "checkpoints" / "last.pt"
+        resumed = vlearn_train.main(
+            make_cfg(
+                "vlearn", tmp_path, "collector.total_frames=2000", f"resume={ckpt}"
+            )
+        )
+        assert "Resumed without a replay buffer" in capsys.readouterr().out
+        # Batches of 200 frames (50 transitions, 50 updates) end at 1000, 1200, ..., 2000:
+        # the one at 1000 only refills (400 frames of warm-up: updates from 1200 on).
+        assert resumed["frames"] == 2000 and resumed["updates"] == 150 + 5 * 50
+
     def test_corrupt_checkpoint_gives_clear_error(self, tmp_path):
         cfg = make_cfg("sac", tmp_path, "collector.total_frames=400")
         sac_train.main(cfg)
