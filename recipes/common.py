@@ -18,6 +18,7 @@ transition is one policy step, and ``optim.utd_ratio`` is gradient steps per pol
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import ctypes.util
 import json
@@ -926,6 +927,24 @@ def _episode_metrics(batch: TensorDictBase, action_repeat: int) -> dict:
     }
 
 
+@contextlib.contextmanager
+def _subnormals_flushed(enabled: bool):
+    """Flush subnormal floats to zero on the CPU (``torch.set_flush_denormal``) while inside.
+
+    Subnormal activations and gradients make CPU matmuls several times slower, and they
+    build up as training goes on: resumed from its 100k-frame checkpoint, preset=fast's
+    humanoid-stand update went from 12.6 to 19-24 s per 1000 frames within 5k frames, and
+    stayed at 12-14 s with flushing (docs/recipes.md). Flushing changes only values below
+    1.2e-38 (float32). The flag is process-wide, so it is cleared again on the way out.
+    """
+    flushed = enabled and torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if flushed:
+            torch.set_flush_denormal(False)
+
+
 def train(
     cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]
 ) -> dict:
@@ -935,6 +954,18 @@ def train(
         cfg: the recipe config (see ``recipes/*/config.yaml``).
         make_agent: ``(cfg, obs_dim, action_spec) -> Agent``, the recipe's only part.
     """
+    flush = require_bool(
+        "flush_denormal",
+        cfg.flush_denormal,
+        "true (flush subnormal floats to zero on the CPU) or false",
+    )
+    with _subnormals_flushed(flush):
+        return _train(cfg, make_agent)
+
+
+def _train(
+    cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]
+) -> dict:
     _check_counts(cfg)
     _check_critic_updates(cfg)
     algorithm = cfg.algorithm

@@ -413,6 +413,35 @@ class TestConfig:
             sac_train.main(cfg)
 
 
+class TestSubnormals:
+    SUBNORMAL = 1e-39  # below float32's smallest normal number, 1.2e-38
+
+    @staticmethod
+    def doubled(x: float) -> float:
+        return float(torch.tensor([x]) * 2)
+
+    @pytest.mark.parametrize("flush", [True, False])
+    def test_flush_denormal_flushes_during_the_run_and_not_after(self, tmp_path, flush):
+        if not torch.set_flush_denormal(True):
+            pytest.skip("this CPU cannot flush subnormals")
+        torch.set_flush_denormal(False)
+        seen = []
+
+        def make_agent(cfg, obs_dim, action_spec):  # runs inside the training run
+            seen.append(self.doubled(self.SUBNORMAL))
+            return vlearn_train.make_agent(cfg, obs_dim, action_spec)
+
+        cfg = make_cfg("vlearn", tmp_path, f"flush_denormal={str(flush).lower()}")
+        common.train(cfg, make_agent)
+        assert seen == [0.0 if flush else pytest.approx(2 * self.SUBNORMAL)]
+        assert self.doubled(self.SUBNORMAL) == pytest.approx(2 * self.SUBNORMAL)
+
+    def test_flush_denormal_must_be_a_boolean(self, tmp_path):
+        cfg = make_cfg("sac", tmp_path, "flush_denormal=1")
+        with pytest.raises(ValueError, match="flush_denormal=1: expected true"):
+            sac_train.main(cfg)
+
+
 class TestNetworkOptions:
     def test_residual_architecture_is_embedding_blocks_layernorm_head(self, tmp_path):
         cfg = make_cfg(

@@ -11,6 +11,7 @@ seed: 0            # seeds torch/numpy/python, the training envs (seed, seed+1, 
 device: cpu        # training device; empty string: cuda if available, else cpu
 resume: null       # path to a checkpoint (run_dir/checkpoints/last.pt) to continue that run
 num_threads: 1     # torch CPU threads; 1 resists slowdowns on a shared machine; null: torch's default
+flush_denormal: true  # flush subnormal floats to zero on CPU: late-training matmuls stay fast (docs/recipes.md)
 
 env:
   library: dm_control      # dm_control | gymnasium | myosuite
