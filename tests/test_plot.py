@@ -10,7 +10,9 @@ import yaml
 
 class TestPlot:
     @staticmethod
-    def write_runs(tmp_path):
+    def write_runs(
+        tmp_path, task="cartpole-swingup", action_repeat=4, frames=(0, 1000, 2000)
+    ):
         """4 seeds of Vlearn and of V-trace; return = frames / 100 + offset + seed."""
         for algorithm, variant, offset in [
             ("vlearn", "wis", 0.0),
@@ -22,12 +24,12 @@ class TestPlot:
                 cfg = {
                     "algorithm": algorithm,
                     "seed": seed,
-                    "env": {"name": "cartpole-swingup", "action_repeat": 4},
+                    "env": {"name": task, "action_repeat": action_repeat},
                     "loss": {"critic_loss": variant},
                 }
                 (run / "config.yaml").write_text(yaml.safe_dump(cfg))
                 rows = ["frames,return_mean"] + [
-                    f"{f},{f / 100 + offset + seed}" for f in (0, 1000, 2000)
+                    f"{f},{f / 100 + offset + seed}" for f in frames
                 ]
                 (run / "eval.csv").write_text("\n".join(rows) + "\n")
                 # the csv logger's time spent evaluating: not a run directory
@@ -135,6 +137,58 @@ class TestPlot:
         with pytest.raises(ValueError, match="vlearn-wis-0.*Plot them by frames"):
             plot.main(
                 [str(tmp_path), "--out", str(tmp_path / "c.png"), "--x-axis", "time"]
+            )
+
+    def test_published_points_are_drawn_up_to_the_runs_last_frame(self, tmp_path):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from torchrl_vlearn import plot
+
+        _, ax = plt.subplots()
+        assert plot.draw_published(ax, "humanoid-stand", 250_000) == [
+            "SAC",
+            "SAC+SimBa",
+        ]
+        sac = ax.containers[0]  # one errorbar container per algorithm, in that order
+        # at the published frames, dodged sideways by less than 1% of the axis
+        np.testing.assert_allclose(
+            np.asarray(sac.lines[0].get_xdata(), float),
+            [100_000, 200_000],
+            atol=0.01 * 250_000,
+        )
+        assert list(sac.lines[0].get_ydata()) == [6, 14]
+        assert plot.draw_published(ax, "cartpole-balance", 250_000) == []
+
+        self.write_runs(tmp_path, "humanoid-stand", 2, (0, 100_000, 200_000))
+        out = tmp_path / "c.png"
+        table = plot.main([str(tmp_path), "--out", str(out), "--published"])
+        assert "Published points (mean ± std over seeds): SonyResearch/simba" in table
+
+    def test_published_points_need_the_runs_at_action_repeat_2(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)  # cartpole-swingup, which is published, at repeat 4
+        table = plot.main(
+            [str(tmp_path), "--out", str(tmp_path / "c.png"), "--published"]
+        )
+        assert "Published points" not in table
+
+    def test_published_points_need_the_frames_axis(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)
+        with pytest.raises(ValueError, match="--published needs the frames axis"):
+            plot.main(
+                [
+                    str(tmp_path),
+                    "--out",
+                    str(tmp_path / "c.png"),
+                    "--x-axis",
+                    "time",
+                    "--published",
+                ]
             )
 
     def test_a_path_that_does_not_exist_is_an_error(self, tmp_path):

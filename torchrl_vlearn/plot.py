@@ -16,6 +16,8 @@ to the last frame. ``--max-frames`` cuts every run at one frame budget, so longe
 with shorter ones at equal frames; ``--x-axis time`` plots the returns against training
 wall-clock minutes instead of frames (returns per hour, not per frame). ``--compare A B`` (repeatable)
 adds rliable's probability of improvement P(A > B) per task and over the tasks both ran.
+``--published`` draws the published SAC numbers of :mod:`torchrl_vlearn.published` at equal
+frames on the tasks whose runs use their action repeat, 2.
 
 Training time is what the csv logger's ``scalars/time/`` records for the phases that make up
 training (collecting, writing and sampling the replay buffer, the updates), summed; evaluation
@@ -52,8 +54,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from torchrl_vlearn.published import SOURCE as PUBLISHED_SOURCE, published_points
+
 __all__ = [
     "bootstrap_ci",
+    "draw_published",
     "find_runs",
     "iqm",
     "load_runs",
@@ -373,6 +378,37 @@ def save_figure(
     return command
 
 
+_PUBLISHED_STYLE = {
+    "SAC": ("o", "black"),
+    "SAC+SimBa": ("s", "dimgray"),
+    "TD7": ("^", "gray"),
+}
+
+
+def draw_published(ax, task: str, max_frames: int) -> list[str]:
+    """Published mean ± std (:mod:`torchrl_vlearn.published`) on ``ax`` up to
+    ``max_frames``, side by side at each frame count; returns the algorithms drawn."""
+    points = published_points(task, max_frames)
+    for i, (algorithm, curve) in enumerate(points.items()):
+        frames, means, stds = zip(*curve)
+        # Dodged by 1.5% of the axis, so that the bars at one frame count stay apart.
+        dodge = (i - (len(points) - 1) / 2) * 0.015 * max_frames
+        frames = [f + dodge for f in frames]
+        marker, colour = _PUBLISHED_STYLE.get(algorithm, ("d", "gray"))
+        has_std = all(s is not None for s in stds)
+        ax.errorbar(
+            frames,
+            means,
+            yerr=stds if has_std else None,
+            fmt=marker,
+            color=colour,
+            markersize=5,
+            capsize=3,
+            label=f"published {algorithm}" + ("" if has_std else " (mean)"),
+        )
+    return list(points)
+
+
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(
         prog="python -m torchrl_vlearn.plot", description=__doc__.split("\n")[0]
@@ -407,6 +443,12 @@ def main(argv: list[str] | None = None) -> str:
         help="add P(METHOD > BASELINE) per task and over the tasks to the table "
         "(repeatable)",
     )
+    parser.add_argument(
+        "--published",
+        action="store_true",
+        help="draw the published SAC (SAC+SimBa, TD7) mean ± std at equal frames on each "
+        "task whose runs all use action repeat 2 (frames axis only)",
+    )
     args = parser.parse_args(argv)
 
     import matplotlib
@@ -419,6 +461,11 @@ def main(argv: list[str] | None = None) -> str:
         _comparison(groups, *pair, args.reps, args.seed) for pair in args.compare
     ]
     x = "minutes" if args.x_axis == "time" else "frames"
+    if x == "minutes" and args.published:
+        raise ValueError(
+            "--published needs the frames axis (--x-axis frames): the published runs "
+            "have no training minutes."
+        )
     if x == "minutes":
         untimed = [
             r["dir"] for rs in groups.values() for r in rs if r["minutes"] is None
@@ -440,6 +487,7 @@ def main(argv: list[str] | None = None) -> str:
     )
     for ax in axes.flat[len(tasks) :]:
         ax.set_visible(False)
+    drew_published = False
     for ax, task in zip(axes.flat, tasks):
         for (t, method), runs in sorted(groups.items()):
             if t != task:
@@ -449,6 +497,10 @@ def main(argv: list[str] | None = None) -> str:
             colour = colours[method]
             ax.plot(grid, iqm(scores), color=colour, label=f"{method} (n={len(runs)})")
             ax.fill_between(grid, low, high, color=colour, alpha=0.2)
+        task_runs = [r for (t, _), rs in groups.items() if t == task for r in rs]
+        if args.published and all(r["action_repeat"] == 2 for r in task_runs):
+            if draw_published(ax, task, max(r["frames"][-1] for r in task_runs)):
+                drew_published = True
         ax.set(
             title=task,
             xlabel=(
@@ -465,6 +517,8 @@ def main(argv: list[str] | None = None) -> str:
     command = save_figure(fig, out, "torchrl_vlearn.plot", argv, width=85)
 
     table = f"Made by `{command}`.\n\n{_table(groups, args.reps, args.seed)}\n"
+    if drew_published:
+        table += f"\nPublished points (mean ± std over seeds): {PUBLISHED_SOURCE}.\n"
     for comparison in comparisons:
         table += f"\n{comparison}\n"
     table_path = Path(args.table) if args.table else out.with_suffix(".md")
