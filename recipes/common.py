@@ -466,9 +466,8 @@ def replay_buffer_state(replay_buffer) -> dict:
 
 def load_replay_buffer_state(replay_buffer, state: dict) -> None:
     """Inverse of :func:`replay_buffer_state`, into a freshly built buffer."""
-    if (
-        "filled_rows" not in state["_storage"]
-    ):  # a whole-capacity state (older checkpoints)
+    if "filled_rows" not in state["_storage"]:
+        # A whole-capacity state_dict, as checkpoints before the filled rows held.
         replay_buffer.load_state_dict(state)
         return
     rows = state["_storage"]["filled_rows"]

@@ -305,6 +305,15 @@ class TestCheckpoint:
         assert len(restored) == 302
         torch.testing.assert_close(restored[:]["obs"], rb[:]["obs"])
 
+    def test_a_whole_capacity_buffer_state_still_loads(self):
+        cfg = make_cfg("vlearn", Path("/tmp")).replay_buffer
+        rb = common.make_replay_buffer(cfg, batch_size=8, device="cpu")
+        rb.extend(TensorDict({"obs": torch.randn(20, 2)}, [20]))
+        restored = common.make_replay_buffer(cfg, batch_size=8, device="cpu")
+        common.load_replay_buffer_state(restored, rb.state_dict())  # TorchRL's own
+        assert len(restored) == 20
+        torch.testing.assert_close(restored[:]["obs"], rb[:]["obs"])
+
     def test_buffer_larger_than_the_resumed_runs_capacity_is_named(self):
         cfg = make_cfg("vlearn", Path("/tmp")).replay_buffer
         rb = common.make_replay_buffer(cfg, batch_size=8, device="cpu")
