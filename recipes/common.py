@@ -455,12 +455,9 @@ def replay_buffer_state(replay_buffer) -> dict:
     are kept as they are, so :func:`load_replay_buffer_state` restores the buffer exactly.
     """
     state = replay_buffer.state_dict()
-    storage = replay_buffer.storage
-    filled = len(storage)
-    state["_storage"] = {
-        "filled_rows": storage[:filled].clone() if filled else None,
-        "_len": filled,
-    }
+    filled = len(replay_buffer.storage)
+    rows = replay_buffer.storage[:filled].clone() if filled else None
+    state["_storage"] = {"filled_rows": rows}
     return state
 
 

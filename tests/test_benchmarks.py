@@ -97,7 +97,8 @@ class TestBenchmarkScripts:
         assert rows[-1].startswith("600,")
         # Its checkpoint keeps the replay buffer, so an interrupted run resumes exactly.
         state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
-        assert state["replay_buffer"]["_storage"]["_len"] == 600 // 2  # action repeat 2
+        rows = state["replay_buffer"]["_storage"]["filled_rows"]
+        assert rows.shape == (600 // 2,)  # every transition, at action repeat 2
         # A second call finds the run finished and does not run it again.
         out = subprocess.run(
             [sys.executable, *args],

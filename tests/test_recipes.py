@@ -262,16 +262,22 @@ class TestCheckpoint:
         resumed = list(range(saved + 200, 4001, 200))
         assert frames[-len(resumed) :] == resumed
 
+    @staticmethod
+    def buffer(rb_cfg, obs=None):
+        """The recipes' replay buffer, holding ``obs`` as transitions when given."""
+        rb = common.make_replay_buffer(rb_cfg, batch_size=8, device="cpu")
+        if obs is not None:
+            rb.extend(TensorDict({"obs": obs}, [len(obs)]))
+        return rb
+
     @pytest.mark.parametrize("prioritized", [False, True])
     def test_checkpointed_buffer_holds_only_its_rows_and_restores_exactly(
         self, prioritized
     ):
-        cfg = make_cfg(
+        rb_cfg = make_cfg(
             "vlearn", Path("/tmp"), f"replay_buffer.prioritized={prioritized}"
-        )
-        rb_cfg = cfg.replay_buffer
-        rb = common.make_replay_buffer(rb_cfg, batch_size=8, device="cpu")
-        rb.extend(TensorDict({"obs": torch.randn(300, 50)}, [300]))
+        ).replay_buffer
+        rb = self.buffer(rb_cfg, torch.randn(300, 50))
         if prioritized:
             some = torch.arange(0, 300, 7)
             rb.update_priority(some, torch.rand(len(some)) * 5)
@@ -281,7 +287,7 @@ class TestCheckpoint:
         size = len(pickle.dumps(state["_storage"]))
         assert size < 300 * 50 * 4 * 2, size
 
-        restored = common.make_replay_buffer(rb_cfg, batch_size=8, device="cpu")
+        restored = self.buffer(rb_cfg)
         common.load_replay_buffer_state(restored, state)
         assert len(restored) == 300
         torch.testing.assert_close(restored[:]["obs"], rb[:]["obs"])
@@ -307,22 +313,19 @@ class TestCheckpoint:
 
     def test_a_whole_capacity_buffer_state_still_loads(self):
         cfg = make_cfg("vlearn", Path("/tmp")).replay_buffer
-        rb = common.make_replay_buffer(cfg, batch_size=8, device="cpu")
-        rb.extend(TensorDict({"obs": torch.randn(20, 2)}, [20]))
-        restored = common.make_replay_buffer(cfg, batch_size=8, device="cpu")
+        rb, restored = self.buffer(cfg, torch.randn(20, 2)), self.buffer(cfg)
         common.load_replay_buffer_state(restored, rb.state_dict())  # TorchRL's own
         assert len(restored) == 20
         torch.testing.assert_close(restored[:]["obs"], rb[:]["obs"])
 
     def test_buffer_larger_than_the_resumed_runs_capacity_is_named(self):
-        cfg = make_cfg("vlearn", Path("/tmp")).replay_buffer
-        rb = common.make_replay_buffer(cfg, batch_size=8, device="cpu")
-        rb.extend(TensorDict({"obs": torch.randn(20, 2)}, [20]))
+        rb = self.buffer(
+            make_cfg("vlearn", Path("/tmp")).replay_buffer, torch.randn(20, 2)
+        )
         small = make_cfg("vlearn", Path("/tmp"), "replay_buffer.size=10").replay_buffer
         with pytest.raises(CheckpointError, match="replay_buffer.size>=20"):
             common.load_replay_buffer_state(
-                common.make_replay_buffer(small, batch_size=8, device="cpu"),
-                common.replay_buffer_state(rb),
+                self.buffer(small), common.replay_buffer_state(rb)
             )
 
     def test_resume_without_buffer_refills_a_warmup_before_updating(

@@ -450,6 +450,11 @@ def main(argv: list[str] | None = None) -> str:
         "task whose runs all use action repeat 2 (frames axis only)",
     )
     args = parser.parse_args(argv)
+    if args.published and args.x_axis == "time":
+        raise ValueError(
+            "--published needs the frames axis (--x-axis frames): the published runs "
+            "have no training minutes."
+        )
 
     import matplotlib
 
@@ -461,11 +466,6 @@ def main(argv: list[str] | None = None) -> str:
         _comparison(groups, *pair, args.reps, args.seed) for pair in args.compare
     ]
     x = "minutes" if args.x_axis == "time" else "frames"
-    if x == "minutes" and args.published:
-        raise ValueError(
-            "--published needs the frames axis (--x-axis frames): the published runs "
-            "have no training minutes."
-        )
     if x == "minutes":
         untimed = [
             r["dir"] for rs in groups.values() for r in rs if r["minutes"] is None
@@ -499,8 +499,8 @@ def main(argv: list[str] | None = None) -> str:
             ax.fill_between(grid, low, high, color=colour, alpha=0.2)
         task_runs = [r for (t, _), rs in groups.items() if t == task for r in rs]
         if args.published and all(r["action_repeat"] == 2 for r in task_runs):
-            if draw_published(ax, task, max(r["frames"][-1] for r in task_runs)):
-                drew_published = True
+            drawn = draw_published(ax, task, max(r["frames"][-1] for r in task_runs))
+            drew_published = drew_published or bool(drawn)
         ax.set(
             title=task,
             xlabel=(
