@@ -265,11 +265,22 @@ def _project_w2(scale, old_scale, bound, cov_type):
 # covariance Sigma~^-1 = (eta Sigma_o^-1 + Sigma^-1) / (eta + 1) has eigenvalues
 #     s_i(eta) = (eta + 1) m_i / (eta m_i + 1),   s_i - 1 = (m_i - 1) / (eta m_i + 1),
 # so KL_cov(eta) = 1/2 sum_i (s_i - 1 - log s_i) is a 1-D monotone function per state.
+def _x_minus_log1p(x: Tensor) -> Tensor:
+    """``x - log(1 + x)`` for the float64 solve, through ``log`` rather than ``log1p``.
+
+    On CPU, float64 ``log1p`` is about 8x slower than ``log`` and was the largest single cost
+    of the projection. In float64, ``1 + x`` rounds by at most 1.1e-16, so the sum over the
+    action dimensions is off by ~1e-14 at most: far below the bounds (>= 1e-4) it is solved
+    against, and the Newton root is unchanged to the tests' precision.
+    """
+    return x - torch.log(1.0 + x)
+
+
 def _kl_cov_of_eta(eigs: Tensor, eta: Tensor) -> tuple[Tensor, Tensor]:
     """``KL_cov(eta)`` and its derivative ``dKL/deta`` from whitened eigenvalues."""
     eta = eta.unsqueeze(-1)
     excess = (eigs - 1.0) / (eta * eigs + 1.0)  # s - 1, free of cancellation
-    kl = 0.5 * (excess - torch.log1p(excess)).sum(-1)
+    kl = 0.5 * _x_minus_log1p(excess).sum(-1)
     # d/deta (s - 1 - log s) = (1 - 1/s) ds/deta, with ds/deta = m (1 - m) / (eta m + 1)^2,
     # simplifies to -(s - 1)^2 / (eta + 1).
     dkl = -0.5 * excess.square().sum(-1) / (eta.squeeze(-1) + 1.0)
@@ -290,7 +301,7 @@ def _solve_kl_multiplier(
     of 1e-10..1e10 and bounds up to 1 (measured; cold starts at 0 needed 15). A fixed count
     keeps shapes and control flow static: no host sync, compilable, CUDA-graph safe.
     """
-    # With S = sum(x - log1p(x)) = 2 KL and Q = sum(x^2), the Newton step on phi is
+    # With S = sum(x - log(1 + x)) = 2 KL and Q = sum(x^2), the Newton step on phi is
     #     eta += (t - phi) / phi' = 2 (eta + 1) S (t sqrt(S / 2) - 1) / Q,   t = bound^-1/2,
     # written out to keep the op count per iteration small (this loop dominates the cost).
     eta = ((kl_at_zero / bound).sqrt() - 1.0).clamp_min(0.0)
@@ -299,7 +310,7 @@ def _solve_kl_multiplier(
     tiny = torch.finfo(eigs.dtype).tiny
     for _ in range(iters):
         excess = eigs_m1 / torch.addcmul(torch.ones_like(eigs), eta.unsqueeze(-1), eigs)
-        two_kl = (excess - torch.log1p(excess)).sum(-1)
+        two_kl = _x_minus_log1p(excess).sum(-1)
         sq = excess.square().sum(-1).clamp_min(tiny)  # 0 only in inactive rows (m = 1)
         step = 2.0 * (eta + 1.0) * two_kl * (half_target * two_kl.sqrt() - 1.0) / sq
         eta = (eta + step).clamp_min(0.0)
