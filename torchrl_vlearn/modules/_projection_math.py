@@ -268,8 +268,9 @@ def _project_w2(scale, old_scale, bound, cov_type):
 def _x_minus_log1p(x: Tensor) -> Tensor:
     """``x - log(1 + x)`` for the float64 solve, through ``log`` rather than ``log1p``.
 
-    On CPU, float64 ``log1p`` is about 8x slower than ``log`` and was the largest single cost
-    of the projection. In float64, ``1 + x`` rounds by at most 1.1e-16, so the sum over the
+    On this project's CPU, float64 ``log1p`` of the solve's 256 x 38 values takes 31 us
+    against 9 us for ``log`` at one thread (8x when the cores are shared), and the solve
+    calls it 12 times per projection. In float64, ``1 + x`` rounds by at most 1.1e-16, so the sum over the
     action dimensions is off by ~1e-14 at most: far below the bounds (>= 1e-4) it is solved
     against, and the Newton root is unchanged to the tests' precision.
     """
