@@ -175,6 +175,13 @@ class TestPlot:
         )
         assert "Published points" not in table
 
+    def test_published_on_the_time_axis_is_refused_before_reading_runs(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        missing = tmp_path / "no-such-run"
+        with pytest.raises(ValueError, match="--published needs the frames axis"):
+            plot.main([str(missing), "--published", "--x-axis", "time"])
+
     def test_published_points_need_the_frames_axis(self, tmp_path):
         from torchrl_vlearn import plot
 

@@ -261,22 +261,22 @@ def _project_w2(scale, old_scale, bound, cov_type):
 
 
 # KL covariance projection --------------------------------------------------------------
-# In the basis whitened by Sigma_o, the covariance has eigenvalues m_i, and the projected
-# covariance Sigma~^-1 = (eta Sigma_o^-1 + Sigma^-1) / (eta + 1) has eigenvalues
-#     s_i(eta) = (eta + 1) m_i / (eta m_i + 1),   s_i - 1 = (m_i - 1) / (eta m_i + 1),
-# so KL_cov(eta) = 1/2 sum_i (s_i - 1 - log s_i) is a 1-D monotone function per state.
 def _x_minus_log1p(x: Tensor) -> Tensor:
     """``x - log(1 + x)`` for the float64 solve, through ``log`` rather than ``log1p``.
 
     On this project's CPU, float64 ``log1p`` of the solve's 256 x 38 values takes 31 us
     against 9 us for ``log`` at one thread (8x when the cores are shared), and the solve
-    calls it 12 times per projection. In float64, ``1 + x`` rounds by at most 1.1e-16, so the sum over the
-    action dimensions is off by ~1e-14 at most: far below the bounds (>= 1e-4) it is solved
-    against, and the Newton root is unchanged to the tests' precision.
+    calls it 12 times per projection. In float64, ``1 + x`` rounds by at most 1.1e-16, so
+    the sum over the action dimensions is off by ~1e-14 at most: far below the bounds
+    (>= 1e-4) it is solved against, and the Newton root is unchanged to the tests' precision.
     """
     return x - torch.log(1.0 + x)
 
 
+# In the basis whitened by Sigma_o, the covariance has eigenvalues m_i, and the projected
+# covariance Sigma~^-1 = (eta Sigma_o^-1 + Sigma^-1) / (eta + 1) has eigenvalues
+#     s_i(eta) = (eta + 1) m_i / (eta m_i + 1),   s_i - 1 = (m_i - 1) / (eta m_i + 1),
+# so KL_cov(eta) = 1/2 sum_i (s_i - 1 - log s_i) is a 1-D monotone function per state.
 def _kl_cov_of_eta(eigs: Tensor, eta: Tensor) -> tuple[Tensor, Tensor]:
     """``KL_cov(eta)`` and its derivative ``dKL/deta`` from whitened eigenvalues."""
     eta = eta.unsqueeze(-1)
