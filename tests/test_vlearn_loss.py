@@ -158,6 +158,28 @@ class TestVLearnLoss:
         torch.testing.assert_close(out["importance_weight_mean"], rho.mean().detach())
         assert out["clip_fraction"].item() == 0.25
 
+    @pytest.mark.parametrize("critic_loss", ["wis", "vtrace", "none"])
+    def test_critic_loss_alone_equals_the_joint_term_without_online_next_values(
+        self, tiny_actor, tiny_critic, critic_loss
+    ):
+        # a critic-only step calls critic_loss alone: same loss and gradient as the
+        # joint forward's term, with the target (not online) critics at s'
+        loss = make_loss(tiny_actor, tiny_critic, critic_loss=critic_loss)
+        perturb_(loss.target_value_network_params, 0.3, seed=3)
+        batch = hand_batch(tiny_actor)
+        alone = loss.critic_loss(batch.clone())[0]
+        joint = loss(batch.clone())["loss_critic"]
+        torch.testing.assert_close(alone, joint)
+        params = list(loss.value_network_params.values(True, True))
+        torch.testing.assert_close(
+            torch.autograd.grad(alone, params), torch.autograd.grad(joint, params)
+        )
+        values = loss.value_predictions(batch, online_next=False)
+        expected = {"value", "target_next_value"}
+        assert set(values) == expected | (
+            {"target_value"} if critic_loss == "vtrace" else set()
+        )
+
     @pytest.mark.parametrize("reduction", ["min", "mean"])
     def test_combined_state_values_follow_ensemble_reduction(
         self, tiny_actor, tiny_critic, reduction

@@ -468,7 +468,9 @@ class VLearnLoss(LossModule):
         }  # fmt: skip
         return TensorDict(params, batch_size=tensordict.batch_size)
 
-    def value_predictions(self, tensordict: TensorDictBase) -> dict[str, Tensor]:
+    def value_predictions(
+        self, tensordict: TensorDictBase, *, online_next: bool = True
+    ) -> dict[str, Tensor]:
         """Ensemble values at ``s`` and ``s'``, online and target, as ``[N, *batch]``.
 
         Only the online values at ``s`` are computed with gradient, in a call of their
@@ -476,26 +478,33 @@ class VLearnLoss(LossModule):
         through twice the rows. The target values at ``s`` are computed only for the
         V-trace critic, the one variant that uses them.
 
+        Args:
+            tensordict: the minibatch.
+            online_next: also the online critics at ``s'``, which only the advantage
+                uses; the critic loss alone (e.g. a critic-only step) does without them.
+
         Returns:
             ``value`` (online at ``s``, with gradient), ``next_value`` (online at
-            ``s'``), ``target_next_value`` and, for ``critic_loss="vtrace"``,
-            ``target_value`` (target networks at ``s``); all but ``value`` are detached.
+            ``s'``, if ``online_next``), ``target_next_value`` and, for
+            ``critic_loss="vtrace"``, ``target_value`` (target networks at ``s``); all but
+            ``value`` are detached.
         """
         in_keys = self.value_network.in_keys
         states = tensordict.select(*in_keys)
         next_states = tensordict.get("next").select(*in_keys)
         values = {"value": self._ensemble(states, self.value_network_params)}
         with torch.no_grad():
-            # Online and target critics at s' in one call: stacking the 2N parameter sets
-            # costs less than a second vmapped call.
-            both = torch.cat(
-                [self.value_network_params.data, self.target_value_network_params.data],
-                0,
-            )
-            next_values = self._ensemble(next_states, both)
-            n = self.num_value_nets
-            values["next_value"] = next_values[:n]
-            values["target_next_value"] = next_values[n:]
+            target = self.target_value_network_params.data
+            if online_next:
+                # Online and target critics at s' in one call: stacking the 2N parameter
+                # sets costs less than a second vmapped call.
+                both = torch.cat([self.value_network_params.data, target], 0)
+                next_values = self._ensemble(next_states, both)
+                n = self.num_value_nets
+                values["next_value"] = next_values[:n]
+                values["target_next_value"] = next_values[n:]
+            else:
+                values["target_next_value"] = self._ensemble(next_states, target)
             if self._needs_target_value:
                 values["target_value"] = self._ensemble(
                     states, self.target_value_network_params
@@ -546,7 +555,8 @@ class VLearnLoss(LossModule):
             (per sample, detached).
         """
         policy = self.policy_params(tensordict) if policy is None else policy
-        values = self.value_predictions(tensordict) if values is None else values
+        if values is None:
+            values = self.value_predictions(tensordict, online_next=False)
         with torch.no_grad():
             weight = self._weights(tensordict, policy)
             y = self._bootstrap(tensordict, self._combine(values["target_next_value"]))
