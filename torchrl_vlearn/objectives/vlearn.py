@@ -494,17 +494,16 @@ class VLearnLoss(LossModule):
         next_states = tensordict.get("next").select(*in_keys)
         values = {"value": self._ensemble(states, self.value_network_params)}
         with torch.no_grad():
-            target = self.target_value_network_params.data
+            # Online and target critics at s' in one call: stacking the 2N parameter sets
+            # costs less than a second vmapped call.
+            params = self.target_value_network_params.data
             if online_next:
-                # Online and target critics at s' in one call: stacking the 2N parameter
-                # sets costs less than a second vmapped call.
-                both = torch.cat([self.value_network_params.data, target], 0)
-                next_values = self._ensemble(next_states, both)
-                n = self.num_value_nets
+                params = torch.cat([self.value_network_params.data, params], 0)
+            next_values = self._ensemble(next_states, params)
+            n = self.num_value_nets
+            values["target_next_value"] = next_values[-n:]
+            if online_next:
                 values["next_value"] = next_values[:n]
-                values["target_next_value"] = next_values[n:]
-            else:
-                values["target_next_value"] = self._ensemble(next_states, target)
             if self._needs_target_value:
                 values["target_value"] = self._ensemble(
                     states, self.target_value_network_params
