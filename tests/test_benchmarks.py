@@ -158,3 +158,78 @@ def test_learning_driver_labels_ablations_and_shares_the_fast_network_with_sac(
         "vlearn", "dog-stand", 3, tmp_path / "x", args, ["network.layer_norm=true"]
     )
     assert cmd[-2:] == ["algorithm=vlearn-ln", "network.layer_norm=true"]
+
+
+def _gradient_noise():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import gradient_noise
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return gradient_noise
+
+
+@pytest.mark.parametrize("true_scale", [30.0, 500.0, 5000.0])
+def test_gradient_noise_scale_recovers_a_known_noise_scale(true_scale):
+    """Batch gradients G + N(0, Σ/B) with tr(Σ)/|G|² known: the estimate finds it."""
+    gradient_noise = _gradient_noise()
+    rng = np.random.default_rng(0)
+    dim, count, small, big = 200, 4000, 64, 2048
+    signal = rng.normal(size=dim)
+    sigma = np.sqrt(true_scale * (signal**2).sum() / dim)  # tr(Σ) = dim σ²
+
+    def squared_norms(batch):
+        grads = signal + rng.normal(scale=sigma / np.sqrt(batch), size=(count, dim))
+        return (grads**2).sum(-1)
+
+    estimate = gradient_noise.noise_scale(
+        squared_norms(small), squared_norms(big), small, big
+    )
+    assert estimate == pytest.approx(true_scale, rel=0.1)
+
+
+def test_gradient_noise_scale_is_infinite_when_the_norm_falls_as_pure_noise():
+    gradient_noise = _gradient_noise()
+    small = np.full(8, 4.0)
+    # |g|² falls as 1/B from 16 to 256 transitions: no signal under the noise
+    assert gradient_noise.noise_scale(small, small * 16 / 256, 16, 256) == np.inf
+
+
+def test_gradient_noise_scale_is_zero_when_the_norm_does_not_fall():
+    gradient_noise = _gradient_noise()
+    small = np.full(8, 4.0)
+    assert gradient_noise.noise_scale(small, small * 1.0001, 16, 256) == 0.0
+
+
+@pytest.mark.parametrize("recipe", ["vlearn", "sac"])
+def test_gradient_noise_reads_a_recipe_checkpoint(tmp_path, recipe):
+    """From a tiny run's checkpoint: a row per optimised network, finite numbers."""
+    from recipes.sac import train as sac_train
+    from recipes.vlearn import train as vlearn_train
+    from tests.test_recipes import make_cfg
+
+    gradient_noise = _gradient_noise()
+    main = {"vlearn": vlearn_train.main, "sac": sac_train.main}[recipe]
+    summary = main(make_cfg(recipe, tmp_path, "checkpoint.replay_buffer=true"))
+    out = tmp_path / "noise.md"
+    gradient_noise.main(
+        [summary["run_dir"], "--small", "8", "--big", "32", "--count", "4"]
+        + ["--out", str(out)]
+    )
+    rows = [r for r in out.read_text().splitlines() if r.startswith("| ")][1:]
+    assert sorted(r.split(" | ")[2] for r in rows) == ["actor", "critic"]
+    for row in rows:
+        cosine = float(row.split(" | ")[3].split(" ± ")[0])
+        assert -1.0 <= cosine <= 1.0
+
+
+def test_gradient_noise_refuses_a_checkpoint_without_its_replay_buffer(tmp_path):
+    from recipes.vlearn import train as vlearn_train
+    from tests.test_recipes import make_cfg
+
+    gradient_noise = _gradient_noise()
+    summary = vlearn_train.main(
+        make_cfg("vlearn", tmp_path, "checkpoint.replay_buffer=false")
+    )
+    with pytest.raises(ValueError, match="checkpoint.replay_buffer=true"):
+        gradient_noise.main([summary["run_dir"], "--count", "4"])
