@@ -10,10 +10,11 @@ of Large-Batch Training") is the batch size at which the batch gradient's noise 
 as its signal. Far above the training batch, each step's direction is mostly noise and a
 larger batch gives a better step; far below, a larger batch buys little. Both terms are
 estimated without bias from the mean squared norms of K independent small and K big
-batches (the paper's appendix A.1), with a bootstrap over the batches for the interval.
+batches (as in that paper's appendix A), with a bootstrap over the batches for the interval.
 The cosine between the gradients of two independent training-size batches is reported
 as well, as a direct reading of the same thing (≈ 1 / (1 + B_noise / B) when B_noise is
-large).
+large). The same numbers in Adam's coordinates (each gradient scaled by the checkpoint's
+1 / (√v̂ + ε), the step Adam would take) read the noise where the optimiser steps.
 
 It runs on the Vlearn and SAC recipes' checkpoints alike (the gradient of each optimiser
 group's own loss terms, as the recipe's update computes them), so their actors'
@@ -125,6 +126,50 @@ def noise_scale(small_sq: np.ndarray, big_sq: np.ndarray, b_small: int, b_big: i
     return max(trace, 0.0) / signal  # no fall at all: no measurable noise
 
 
+def adam_preconditioner(group) -> torch.Tensor:
+    """1 / (√v̂ + ε) of the group's Adam state, flattened as its gradients are: the
+    per-coordinate scale Adam's step applies, so that the noise is also read in the
+    coordinates the optimiser steps in."""
+    optimizer = group.optimizer
+    (param_group,) = optimizer.param_groups
+    _, beta2 = param_group["betas"]
+    scales = []
+    for p in group.params:
+        state = optimizer.state.get(p)
+        if not state:  # never stepped: Adam's first step is the sign of the gradient
+            raise ValueError(
+                f"the {group.name} optimiser has no Adam state: expected a checkpoint "
+                "written after at least one update."
+            )
+        v_hat = state["exp_avg_sq"] / (1 - beta2 ** float(state["step"]))
+        scales.append((1 / (v_hat.sqrt() + param_group["eps"])).reshape(-1))
+    return torch.cat(scales).double()
+
+
+def _statistics(small: torch.Tensor, big: torch.Tensor, b_small, b_big, rng) -> dict:
+    """Noise scale with its bootstrap interval, and the two-batch cosine."""
+    count = len(small)
+    small_sq = (small**2).sum(-1).numpy()
+    big_sq = (big**2).sum(-1).numpy()
+    boot = [
+        noise_scale(
+            rng.choice(small_sq, count), rng.choice(big_sq, count), b_small, b_big
+        )
+        for _ in range(2000)
+    ]
+    # order statistics, not interpolation: a resample may have no signal (∞)
+    low, high = np.percentile(boot, [2.5, 97.5], method="nearest")
+    pairs = small.reshape(count // 2, 2, -1)
+    cosine = torch.nn.functional.cosine_similarity(pairs[:, 0], pairs[:, 1], dim=-1)
+    return {
+        "cosine": float(cosine.mean()),
+        "cosine_se": float(cosine.std() / np.sqrt(len(cosine))),
+        "noise_scale": float(noise_scale(small_sq, big_sq, b_small, b_big)),
+        "low": float(low),
+        "high": float(high),
+    }
+
+
 def measure(
     run_dir: Path, b_small: int, b_big: int, count: int, seed: int
 ) -> list[dict]:
@@ -134,32 +179,23 @@ def measure(
     big = batch_gradients(agent, replay_buffer, obs_norm, b_big, count)
     rng = np.random.default_rng(seed)
     rows = []
-    for name in small:
-        small_sq = (small[name] ** 2).sum(-1).numpy()
-        big_sq = (big[name] ** 2).sum(-1).numpy()
-        estimate = noise_scale(small_sq, big_sq, b_small, b_big)
-        boot = [
-            noise_scale(
-                rng.choice(small_sq, count), rng.choice(big_sq, count), b_small, b_big
-            )
-            for _ in range(2000)
-        ]
-        # order statistics, not interpolation: a resample may have no signal (∞)
-        low, high = np.percentile(boot, [2.5, 97.5], method="nearest")
-        pairs = small[name].reshape(count // 2, 2, -1)
-        cosine = torch.nn.functional.cosine_similarity(pairs[:, 0], pairs[:, 1], dim=-1)
+    for group in agent.groups:
+        if group.name not in small:
+            continue
+        scale = adam_preconditioner(group)
+        raw = _statistics(small[group.name], big[group.name], b_small, b_big, rng)
+        adam = _statistics(
+            small[group.name] * scale, big[group.name] * scale, b_small, b_big, rng
+        )
         rows.append(
             {
                 "run": run_dir.name,
                 "algorithm": cfg.algorithm,
                 "frames": frames,
-                "group": name,
+                "group": group.name,
                 "batch": cfg.optim.batch_size,
-                "cosine": float(cosine.mean()),
-                "cosine_se": float(cosine.std() / np.sqrt(len(cosine))),
-                "noise_scale": float(estimate),
-                "low": float(low),
-                "high": float(high),
+                **raw,
+                **{f"adam_{k}": v for k, v in adam.items()},
             }
         )
     return rows
@@ -174,14 +210,17 @@ def table(rows: list[dict], command: str, small: int) -> str:
         f"Made by `{command}`.",
         "",
         f"| run | frames | gradient of | cosine of two batches of {small} (± s.e.) "
-        "| noise scale B_noise [95% CI] | B_noise / training batch |",
-        "|---|---|---|---|---|---|",
+        "| noise scale B_noise [95% CI] | B_noise / training batch "
+        "| B_noise in Adam's coordinates [95% CI] |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['run']} | {r['frames']} | {r['group']} | {r['cosine']:.3f} ± "
             f"{r['cosine_se']:.3f} | {_fmt(r['noise_scale'])} [{_fmt(r['low'])}, "
-            f"{_fmt(r['high'])}] | {r['noise_scale'] / r['batch']:.1f} |"
+            f"{_fmt(r['high'])}] | {r['noise_scale'] / r['batch']:.1f} | "
+            f"{_fmt(r['adam_noise_scale'])} [{_fmt(r['adam_low'])}, "
+            f"{_fmt(r['adam_high'])}] |"
         )
     return "\n".join(lines) + "\n"
 
