@@ -90,6 +90,7 @@ def load_run(run_dir: Path):
 
 def batch_gradients(agent, replay_buffer, obs_norm, batch_size: int, count: int):
     """``count`` gradients, each of an independent batch: {group name: [count, n]}."""
+    # SAC's temperature is one scalar: no noise scale to read there
     grads = {group.name: [] for group in agent.groups if group.name != "alpha"}
     for _ in range(count):
         # uniform with replacement over the whole buffer, as its sampler draws
