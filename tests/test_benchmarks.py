@@ -233,3 +233,34 @@ def test_gradient_noise_refuses_a_checkpoint_without_its_replay_buffer(tmp_path)
     )
     with pytest.raises(ValueError, match="checkpoint.replay_buffer=true"):
         gradient_noise.main([summary["run_dir"], "--count", "4"])
+
+
+def test_gradient_noise_adam_preconditioner_is_one_over_root_v_hat_plus_eps():
+    """Checked against Adam's second moment written out by hand, after three steps."""
+    from recipes.common import OptimizerGroup
+
+    gradient_noise = _gradient_noise()
+    torch.manual_seed(0)
+    param = torch.nn.Parameter(torch.randn(5, 3))
+    adam = torch.optim.Adam([param], lr=1e-3, betas=(0.9, 0.99), eps=1e-6)
+    grads = [torch.randn(5, 3) for _ in range(3)]
+    for g in grads:
+        param.grad = g.clone()
+        adam.step()
+    v = sum(
+        (1 - 0.99) * 0.99 ** (len(grads) - 1 - i) * g**2 for i, g in enumerate(grads)
+    )
+    v_hat = v / (1 - 0.99 ** len(grads))
+    expected = (1 / (v_hat.sqrt() + 1e-6)).reshape(-1).double()
+    group = OptimizerGroup("actor", ("loss_actor",), [param], adam)
+    torch.testing.assert_close(gradient_noise.adam_preconditioner(group), expected)
+
+
+def test_gradient_noise_adam_preconditioner_refuses_an_unstepped_optimiser():
+    from recipes.common import OptimizerGroup
+
+    gradient_noise = _gradient_noise()
+    param = torch.nn.Parameter(torch.zeros(2))
+    group = OptimizerGroup("critic", (), [param], torch.optim.Adam([param]))
+    with pytest.raises(ValueError, match="no Adam state"):
+        gradient_noise.adam_preconditioner(group)
