@@ -5,6 +5,7 @@ Speed itself is never asserted here (SPEC: speed lives in benchmarks, not in tim
 
 from __future__ import annotations
 
+import importlib
 import math
 import re
 import subprocess
@@ -22,6 +23,15 @@ def run_script(*args: str) -> None:
     subprocess.run(
         [sys.executable, *args], cwd=ROOT, check=True, capture_output=True, timeout=600
     )
+
+
+def import_benchmark(name: str):
+    """A script of ``benchmarks/`` as a module (the folder is not a package)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
 
 
 def table_numbers(path: Path) -> list[float]:
@@ -132,11 +142,7 @@ def test_diagnostics_plot_reads_the_logged_scalars(tmp_path):
 def test_learning_driver_labels_ablations_and_shares_the_fast_network_with_sac(
     tmp_path,
 ):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import learning
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+    learning = import_benchmark("learning")
     import yaml
 
     fast = yaml.safe_load((ROOT / "recipes/vlearn/preset/fast.yaml").read_text())
@@ -161,12 +167,7 @@ def test_learning_driver_labels_ablations_and_shares_the_fast_network_with_sac(
 
 
 def _gradient_noise():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import gradient_noise
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return gradient_noise
+    return import_benchmark("gradient_noise")
 
 
 @pytest.mark.parametrize("true_scale", [30.0, 500.0, 5000.0])
