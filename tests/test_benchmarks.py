@@ -166,14 +166,10 @@ def test_learning_driver_labels_ablations_and_shares_the_fast_network_with_sac(
     assert cmd[-2:] == ["algorithm=vlearn-ln", "network.layer_norm=true"]
 
 
-def _gradient_noise():
-    return import_benchmark("gradient_noise")
-
-
 @pytest.mark.parametrize("true_scale", [30.0, 500.0, 5000.0])
 def test_gradient_noise_scale_recovers_a_known_noise_scale(true_scale):
     """Batch gradients G + N(0, Σ/B) with tr(Σ)/|G|² known: the estimate finds it."""
-    gradient_noise = _gradient_noise()
+    gradient_noise = import_benchmark("gradient_noise")
     rng = np.random.default_rng(0)
     dim, count, small, big = 200, 4000, 64, 2048
     signal = rng.normal(size=dim)
@@ -190,14 +186,14 @@ def test_gradient_noise_scale_recovers_a_known_noise_scale(true_scale):
 
 
 def test_gradient_noise_scale_is_infinite_when_the_norm_falls_as_pure_noise():
-    gradient_noise = _gradient_noise()
+    gradient_noise = import_benchmark("gradient_noise")
     small = np.full(8, 4.0)
     # |g|² falls as 1/B from 16 to 256 transitions: no signal under the noise
     assert gradient_noise.noise_scale(small, small * 16 / 256, 16, 256) == np.inf
 
 
 def test_gradient_noise_scale_is_zero_when_the_norm_does_not_fall():
-    gradient_noise = _gradient_noise()
+    gradient_noise = import_benchmark("gradient_noise")
     small = np.full(8, 4.0)
     assert gradient_noise.noise_scale(small, small * 1.0001, 16, 256) == 0.0
 
@@ -209,7 +205,7 @@ def test_gradient_noise_reads_a_recipe_checkpoint(tmp_path, recipe):
     from recipes.vlearn import train as vlearn_train
     from tests.test_recipes import make_cfg
 
-    gradient_noise = _gradient_noise()
+    gradient_noise = import_benchmark("gradient_noise")
     main = {"vlearn": vlearn_train.main, "sac": sac_train.main}[recipe]
     summary = main(make_cfg(recipe, tmp_path, "checkpoint.replay_buffer=true"))
     out = tmp_path / "noise.md"
@@ -228,7 +224,7 @@ def test_gradient_noise_refuses_a_checkpoint_without_its_replay_buffer(tmp_path)
     from recipes.vlearn import train as vlearn_train
     from tests.test_recipes import make_cfg
 
-    gradient_noise = _gradient_noise()
+    gradient_noise = import_benchmark("gradient_noise")
     summary = vlearn_train.main(
         make_cfg("vlearn", tmp_path, "checkpoint.replay_buffer=false")
     )
@@ -240,7 +236,7 @@ def test_gradient_noise_adam_preconditioner_is_one_over_root_v_hat_plus_eps():
     """Checked against Adam's second moment written out by hand, after three steps."""
     from recipes.common import OptimizerGroup
 
-    gradient_noise = _gradient_noise()
+    gradient_noise = import_benchmark("gradient_noise")
     torch.manual_seed(0)
     param = torch.nn.Parameter(torch.randn(5, 3))
     adam = torch.optim.Adam([param], lr=1e-3, betas=(0.9, 0.99), eps=1e-6)
@@ -260,7 +256,7 @@ def test_gradient_noise_adam_preconditioner_is_one_over_root_v_hat_plus_eps():
 def test_gradient_noise_adam_preconditioner_refuses_an_unstepped_optimiser():
     from recipes.common import OptimizerGroup
 
-    gradient_noise = _gradient_noise()
+    gradient_noise = import_benchmark("gradient_noise")
     param = torch.nn.Parameter(torch.zeros(2))
     group = OptimizerGroup("critic", (), [param], torch.optim.Adam([param]))
     with pytest.raises(ValueError, match="no Adam state"):
