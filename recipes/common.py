@@ -370,13 +370,34 @@ class _ConcatInputs(nn.Module):
         return self.net(torch.cat(inputs, dim=-1))
 
 
+def critic_network_config(net_cfg: DictConfig) -> DictConfig:
+    """``net_cfg`` with ``hidden_sizes`` replaced by ``critic_hidden_sizes`` where set."""
+    critic_sizes = net_cfg.get("critic_hidden_sizes")
+    if critic_sizes is None:
+        return net_cfg
+    if not OmegaConf.is_list(critic_sizes) and not isinstance(critic_sizes, (list, tuple)):
+        raise ValueError(
+            f"network.critic_hidden_sizes={critic_sizes!r}: expected a list of widths "
+            "such as [256,256], or null for the actor's network.hidden_sizes."
+        )
+    if len(critic_sizes) == 0:
+        raise ValueError(
+            "network.critic_hidden_sizes=[]: expected at least one width, or null for "
+            "the actor's network.hidden_sizes."
+        )
+    return OmegaConf.merge(net_cfg, {"hidden_sizes": list(critic_sizes)})
+
+
 def make_critic(
     net_cfg: DictConfig, obs_dim: int, action_dim: int | None = None
 ) -> ValueOperator:
     """State-value ``V(s)`` (``action_dim=None``, writes ``state_value``) or ``Q(s, a)``.
 
-    ``Q`` reads ``observation`` and ``action`` and writes ``state_action_value``.
+    ``Q`` reads ``observation`` and ``action`` and writes ``state_action_value``. The
+    widths are ``network.critic_hidden_sizes`` where set, else the actor's
+    ``network.hidden_sizes`` (SimBa and BRO scale the critic, not the actor).
     """
+    net_cfg = critic_network_config(net_cfg)
     if action_dim is None:
         return ValueOperator(_mlp(obs_dim, 1, net_cfg), in_keys=["observation"])
     net = _ConcatInputs(_mlp(obs_dim + action_dim, 1, net_cfg))

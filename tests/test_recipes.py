@@ -484,6 +484,32 @@ class TestNetworkOptions:
         with pytest.raises(ValueError, match=r"equal widths.*\[16, 32\]"):
             common._mlp(5, 3, cfg.network)
 
+    @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
+    def test_critic_hidden_sizes_widen_the_critics_only(self, tmp_path, recipe):
+        from torchrl.data import Bounded
+
+        cfg = make_cfg(
+            recipe,
+            tmp_path,
+            "network.architecture=residual",
+            "network.hidden_sizes=[16]",
+            "network.critic_hidden_sizes=[24,24]",
+        )
+        summary = RECIPES[recipe].main(cfg)
+        assert math.isfinite(summary["final_eval_return"])
+        action_dim = None if recipe == "vlearn" else 1
+        critic = common.make_critic(cfg.network, 5, action_dim)
+        actor = common.make_actor(cfg.network, 5, Bounded(-1.0, 1.0, shape=(1,)))
+        critic_blocks = [m for m in critic.modules() if isinstance(m, common.ResidualBlock)]
+        actor_blocks = [m for m in actor.modules() if isinstance(m, common.ResidualBlock)]
+        assert [b.body[0].normalized_shape for b in critic_blocks] == [(24,), (24,)]
+        assert [b.body[0].normalized_shape for b in actor_blocks] == [(16,)]
+
+    def test_critic_hidden_sizes_must_be_a_list(self, tmp_path):
+        cfg = make_cfg("vlearn", tmp_path, "network.critic_hidden_sizes=256")
+        with pytest.raises(ValueError, match="critic_hidden_sizes=256: expected a list"):
+            common.make_critic(cfg.network, 5)
+
     def test_unknown_architecture_names_the_choices(self, tmp_path):
         cfg = make_cfg("vlearn", tmp_path, "network.architecture=transformer")
         with pytest.raises(ValueError, match=r"'transformer'.*'mlp', 'residual'"):
