@@ -48,7 +48,7 @@ optim:
 network:
   architecture: mlp          # mlp | residual (SimBa: embedding, pre-LN residual blocks, final LN)
   hidden_sizes: [256, 256]   # MLP widths of actor and critics; residual: one block per entry
-  critic_hidden_sizes: null   # the critics' widths where they differ from the actor's; null: hidden_sizes
+  critic_hidden_sizes: null  # the critics' widths where they differ from the actor's; null: hidden_sizes
   residual_expansion: 4      # residual blocks widen to this many times their width inside
   observation_norm: false    # normalise network inputs with running statistics (SimBa's RSNorm)
   activation: relu           # relu | tanh | elu | silu
