@@ -370,7 +370,7 @@ class _ConcatInputs(nn.Module):
         return self.net(torch.cat(inputs, dim=-1))
 
 
-def critic_network_config(net_cfg: DictConfig) -> DictConfig:
+def _critic_network_config(net_cfg: DictConfig) -> DictConfig:
     """``net_cfg`` with ``hidden_sizes`` replaced by ``critic_hidden_sizes`` where set."""
     critic_sizes = net_cfg.get("critic_hidden_sizes")
     if critic_sizes is None:
@@ -397,7 +397,7 @@ def make_critic(
     widths are ``network.critic_hidden_sizes`` where set, else the actor's
     ``network.hidden_sizes`` (SimBa and BRO scale the critic, not the actor).
     """
-    net_cfg = critic_network_config(net_cfg)
+    net_cfg = _critic_network_config(net_cfg)
     if action_dim is None:
         return ValueOperator(_mlp(obs_dim, 1, net_cfg), in_keys=["observation"])
     net = _ConcatInputs(_mlp(obs_dim + action_dim, 1, net_cfg))
