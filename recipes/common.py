@@ -294,7 +294,8 @@ def _residual_net(
     if len(widths) != 1:
         raise ValueError(
             f"network.architecture=residual needs equal widths (one residual block per "
-            f"entry), got network.hidden_sizes={list(net_cfg.hidden_sizes)}; write e.g. "
+            f"entry), got {list(net_cfg.hidden_sizes)} in network.hidden_sizes (or, for "
+            "the critics, network.critic_hidden_sizes where set); write e.g. "
             "[256, 256] for two blocks of width 256."
         )
     (width,) = widths

@@ -484,6 +484,17 @@ class TestNetworkOptions:
         with pytest.raises(ValueError, match=r"equal widths.*\[16, 32\]"):
             common._mlp(5, 3, cfg.network)
 
+    def test_residual_critic_with_unequal_widths_names_the_critic_key(self, tmp_path):
+        cfg = make_cfg(
+            "vlearn",
+            tmp_path,
+            "network.architecture=residual",
+            "network.hidden_sizes=[16]",
+            "network.critic_hidden_sizes=[16,32]",
+        )
+        with pytest.raises(ValueError, match=r"\[16, 32\].*network\.critic_hidden_sizes"):
+            common.make_critic(cfg.network, 5)
+
     @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
     def test_critic_hidden_sizes_widen_the_critics_only(self, tmp_path, recipe):
         from torchrl.data import Bounded
