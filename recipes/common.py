@@ -75,7 +75,11 @@ from torchrl.modules import (
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from torchrl_vlearn.data import uniform_log_prob
-from torchrl_vlearn.modules import NormalizedObservation, RunningObservationNorm
+from torchrl_vlearn.modules import (
+    NormalizedObservation,
+    ResidualBlock,
+    RunningObservationNorm,
+)
 
 __all__ = [
     "Agent",
@@ -266,22 +270,6 @@ def _mlp(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequent
         width = hidden
     layers.append(nn.Linear(width, out_features))
     return nn.Sequential(*layers)
-
-
-class ResidualBlock(nn.Module):
-    """``x + W2 act(W1 LayerNorm(x))``, ``W1`` widening by ``expansion`` (SimBa's block)."""
-
-    def __init__(self, width: int, expansion: int, activation: type[nn.Module]):
-        super().__init__()
-        self.body = nn.Sequential(
-            nn.LayerNorm(width),
-            nn.Linear(width, expansion * width),
-            activation(),
-            nn.Linear(expansion * width, width),
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.body(x)
 
 
 def _residual_net(

@@ -456,16 +456,40 @@ class TestVLearnLoss:
         unweighted = loss(batch.clone().set("priority_weight", weight))
         torch.testing.assert_close(unweighted["loss_critic"], mean["loss_critic"])
 
-    def test_vlearn_loss_vmap_equals_loop(self, tiny_actor, tiny_critic, batch):
-        vmapped = make_loss(tiny_actor, tiny_critic)
-        looped = make_loss(tiny_actor, tiny_critic, deactivate_vmap=True)
-        looped.load_state_dict(vmapped.state_dict())
-        out, expected = looped(batch.clone()), vmapped(batch.clone())
+    @pytest.mark.parametrize(
+        "options",
+        [{"stacked_ensemble": False}, {"deactivate_vmap": True}],
+        ids=["vmap", "loop"],
+    )
+    def test_vlearn_loss_stacked_ensemble_equals_vmap_and_loop(self, options):
+        # float64 and a two-layer LayerNorm critic, so every stacked layer kind is used
+        torch.manual_seed(0)
+        actor = make_actor("tanh").double()
+        critic = TensorDictModule(
+            torch.nn.Sequential(
+                torch.nn.Linear(OBS_DIM, 8),
+                torch.nn.LayerNorm(8),
+                torch.nn.ReLU(),
+                torch.nn.Linear(8, 1),
+            ),
+            in_keys=["observation"],
+            out_keys=["state_value"],
+        ).double()
+        data = make_batch(actor.float()).apply(
+            lambda x: x.double() if x.is_floating_point() else x
+        )
+        actor.double()
+        stacked = make_loss(actor, critic, projection=make_projection())
+        other = make_loss(actor, critic, projection=make_projection(), **options)
+        assert stacked._stacked_value is not None and other._stacked_value is None
+        perturb_(stacked.target_value_network_params, 0.1, seed=3)
+        other.load_state_dict(stacked.state_dict())
+        out, expected = stacked(data.clone()), other(data.clone())
         for key in expected.keys():
-            torch.testing.assert_close(out[key], expected[key])
+            torch.testing.assert_close(out[key], expected[key], msg=key)
         sum(out[key] for key in LOSSES).backward()
         sum(expected[key] for key in LOSSES).backward()
-        for (name, p), q in zip(looped.named_parameters(), vmapped.parameters()):
+        for (name, p), q in zip(stacked.named_parameters(), other.parameters()):
             torch.testing.assert_close(p.grad, q.grad, msg=name)
 
     def test_vlearn_loss_critics_start_different(self, tiny_actor, tiny_critic):

@@ -1,5 +1,6 @@
-"""TensorDict modules of torchrl_vlearn: the TRPL trust-region projections (SPEC §5) and
-running observation normalisation."""
+"""TensorDict modules of torchrl_vlearn: the TRPL trust-region projections (SPEC §5),
+running observation normalisation, and stacked-parameter ensembles (SimBa's residual
+block included)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from torchrl_vlearn.modules._projection_math import (
     project as trpl_project,
     trust_region_distance,
 )
+from torchrl_vlearn.modules.ensemble import ResidualBlock, stacked_forward
 from torchrl_vlearn.modules.observation_norm import (
     NormalizedObservation,
     RunningObservationNorm,
@@ -23,10 +25,12 @@ __all__ = [
     "EntropyControl",
     "GaussianProjection",
     "NormalizedObservation",
+    "ResidualBlock",
     "RunningObservationNorm",
     "TRPLProjection",
     "gaussian_entropy",
     "gaussian_kl",
+    "stacked_forward",
     "trpl_project",
     "trust_region_distance",
 ]
