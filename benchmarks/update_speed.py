@@ -4,6 +4,8 @@ One update = loss forward, backward, optimizer step(s) and target update, on a r
 batch already in memory. In one process and one run, alternating repeats, median:
 
 - ``vlearn``: VLearnLoss, twin V, KL projection (diag), TanhNormal actor; eager;
+- ``vlearn-vmap``: the same with ``stacked_ensemble=False``: the critics evaluated by
+  ``torch.vmap`` over a functional call, as TorchRL's losses do (the lever's baseline);
 - ``vlearn-compiled``: the same update step under ``torch.compile`` (with ``--compile``);
 - ``sac``: TorchRL's ``SACLoss``, twin Q, TanhNormal actor, auto-alpha, set up as TorchRL's SAC
   recipe does (separate actor / critic / alpha Adam optimizers, ``SoftUpdate``); eager.
@@ -77,7 +79,7 @@ def make_batch(obs_dim: int, act_dim: int, batch: int, actor) -> TensorDict:
     return td.exclude("loc", "scale")
 
 
-def vlearn_update(obs_dim, act_dim, batch, compiled):
+def vlearn_update(obs_dim, act_dim, batch, compiled, stacked_ensemble=True):
     torch.manual_seed(0)
     actor = make_actor(obs_dim, act_dim)
     critic = ValueOperator(
@@ -90,7 +92,11 @@ def vlearn_update(obs_dim, act_dim, batch, compiled):
         in_keys=["observation"],
     )
     loss = VLearnLoss(
-        actor, critic, projection=TRPLProjection("kl", 0.05, 0.005), check_inputs=False
+        actor,
+        critic,
+        projection=TRPLProjection("kl", 0.05, 0.005),
+        check_inputs=False,
+        stacked_ensemble=stacked_ensemble,
     )
     loss.make_value_estimator(gamma=0.99)
     # fused Adam: one kernel per parameter group (on CPU 4x faster than foreach here).
@@ -235,16 +241,18 @@ def main():
         f"batch {args.batch}, 256x256 MLPs, {torch.get_num_threads()} CPU threads, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}.",
         "",
-        "| size (obs, act) | SACLoss eager | SACLoss eager, fused Adam | VLearn eager | ratio | "
-        "VLearn compiled | ratio | KL projection share | SAC GFLOP/update | VLearn GFLOP/update | "
-        "VLearn compute bound (upd/s) | VLearn efficiency |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| size (obs, act) | SACLoss eager | SACLoss eager, fused Adam | VLearn eager, vmapped "
+        "critics | ratio | VLearn eager | ratio | VLearn compiled | ratio | KL projection share | "
+        "SAC GFLOP/update | VLearn GFLOP/update | VLearn compute bound (upd/s) | "
+        "VLearn efficiency |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for size in args.sizes:
         obs_dim, act_dim = SIZES[size]
         fns = {
             "sac": sac_update(obs_dim, act_dim, args.batch),
             "sac-fused-adam": sac_update(obs_dim, act_dim, args.batch, fused=True),
+            "vlearn-vmap": vlearn_update(obs_dim, act_dim, args.batch, False, False),
             "vlearn": vlearn_update(obs_dim, act_dim, args.batch, False),
         }
         if args.compile:
@@ -262,6 +270,7 @@ def main():
         )
         lines.append(
             f"| {size} ({obs_dim}, {act_dim}) | {ups['sac']:.1f} | {ups['sac-fused-adam']:.1f} | "
+            f"{ups['vlearn-vmap']:.1f} | {ups['vlearn-vmap'] / ups['sac']:.2f}× | "
             f"{ups['vlearn']:.1f} | {ups['vlearn'] / ups['sac']:.2f}× | {compiled} | "
             f"{times['kl-projection'] / times['vlearn']:.0%} | {sac_flops / 1e9:.3f} | "
             f"{flops / 1e9:.3f} | {bound:.0f} | "

@@ -144,8 +144,8 @@ class VLearnLoss(LossModule):
             built only of linear and LayerNorm layers, elementwise activations and
             residual blocks; otherwise, or with ``False``, by :func:`torch.vmap` over a
             functional call, as TorchRL's losses do. Same values and gradients up to
-            rounding; on a CPU at batch 256 it halves the critics' forward time.
-            Defaults to ``True``.
+            rounding; on a CPU at batch 256 it takes about 40% off the critics'
+            forward time. Defaults to ``True``.
         use_prioritized_weights (bool or str, optional): weight the reduction by
             ``priority_weight`` when present (``"auto"`` or ``True``). Defaults to
             ``"auto"``.
@@ -552,7 +552,12 @@ class VLearnLoss(LossModule):
         return self._combine(values) if combined else values
 
     def _ensemble(self, states: TensorDictBase, params: TensorDictParams) -> Tensor:
-        if self._stacked_value is not None:
+        # The stacked function returns the network's one output; set_keys may since have
+        # pointed tensor_keys.value elsewhere, and then vmap reports the missing entry.
+        stacked = self._stacked_value is not None and _as_tuple(
+            self.value_network.out_keys[0]
+        ) == _as_tuple(self.tensor_keys.value)
+        if stacked:
             value = self._stacked_value(states, params)
         else:
             value = self._vmap_value(states, params).get(self.tensor_keys.value)
