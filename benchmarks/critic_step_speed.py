@@ -9,7 +9,9 @@ one process, alternating repeats, median:
 
 - ``with online V(s')``: the loss is given every value ``value_predictions`` computes for
   the joint update (what the step computed before);
-- ``critic values only``: ``critic_loss`` computes what it needs (the recipe's step).
+- ``critic values only``: ``critic_loss`` computes what it needs (the recipe's step);
+- ``vmapped critics``: that step with ``VLearnLoss.stacked_ensemble`` off, the critics
+  evaluated by ``torch.vmap`` over a functional call (the stacked ensemble's baseline).
 
 At walker-walk sizes with preset=fast's network and at dog sizes with the paper's MLP::
 
@@ -51,6 +53,9 @@ def critic_steps(obs_dim: int, act_dim: int, overrides: list[str], batch_size: i
     torch.manual_seed(0)
     agent = make_agent(cfg, obs_dim, spec)
     loss = agent.loss_module
+    torch.manual_seed(0)
+    vmapped = make_agent(cfg, obs_dim, spec)
+    vmapped.loss_module.stacked_ensemble = False
 
     def with_online_next(batch):
         with torch.no_grad():
@@ -63,6 +68,7 @@ def critic_steps(obs_dim: int, act_dim: int, overrides: list[str], batch_size: i
             agent, critic_loss_fn=with_online_next
         ),
         "critic values only": agent,
+        "vmapped critics": vmapped,
     }
 
     def timed(candidate):
@@ -90,18 +96,22 @@ def main():
         f"steps), batch {args.batch}, {torch.get_num_threads()} CPU threads, "
         f"torch {torch.__version__}.",
         "",
-        "| case | with online V(s′): ms, GFLOP | critic values only: ms, GFLOP | time ratio |",
-        "|---|---|---|---|",
+        "| case | with online V(s′): ms, GFLOP | critic values only: ms, GFLOP | time ratio | "
+        "vmapped critics, values only: ms | stacked / vmapped |",
+        "|---|---|---|---|---|---|",
     ]
     for case, (obs_dim, act_dim, overrides) in CASES.items():
         fns = critic_steps(obs_dim, act_dim, overrides, args.batch)
         times = median_alternating(fns, repeats=args.repeats, calls=args.calls)
         cells = [
-            f"{times[name] * 1e3:.1f}, {count_flops(fn) / 1e9:.3f}"
-            for name, fn in fns.items()
+            f"{times[name] * 1e3:.1f}, {count_flops(fns[name]) / 1e9:.3f}"
+            for name in ("with online V(s')", "critic values only")
         ]
-        old, new = (times[name] for name in fns)
-        lines.append(f"| {case} | {cells[0]} | {cells[1]} | {new / old:.2f}× |")
+        old, new, vmap = (times[name] for name in fns)
+        lines.append(
+            f"| {case} | {cells[0]} | {cells[1]} | {new / old:.2f}× | "
+            f"{vmap * 1e3:.1f} | {new / vmap:.2f}× |"
+        )
         print(lines[-1], flush=True)
     emit_table(lines, args.out)
 

@@ -60,6 +60,21 @@ class TestBenchmarkScripts:
         numbers = table_numbers(out)
         assert numbers and all(math.isfinite(x) and x > 0 for x in numbers)
 
+    def test_critic_step_speed_writes_finite_table(self, tmp_path):
+        out = tmp_path / "critic_step_speed.md"
+        run_script(
+            "benchmarks/critic_step_speed.py",
+            "--repeats",
+            "1",
+            "--calls",
+            "1",
+            "--out",
+            str(out),
+        )
+        numbers = table_numbers(out)
+        assert len(numbers) == 2 * 7  # two cases, seven numbers each
+        assert all(math.isfinite(x) and x > 0 for x in numbers)
+
     def test_projection_speed_writes_finite_table(self, tmp_path):
         out = tmp_path / "projection_speed.md"
         run_script(

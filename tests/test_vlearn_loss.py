@@ -481,7 +481,8 @@ class TestVLearnLoss:
         actor.double()
         stacked = make_loss(actor, critic, projection=make_projection())
         other = make_loss(actor, critic, projection=make_projection(), **options)
-        assert stacked._stacked_value is not None and other._stacked_value is None
+        assert stacked._uses_stacked_ensemble()
+        assert not other._uses_stacked_ensemble()
         perturb_(stacked.target_value_network_params, 0.1, seed=3)
         other.load_state_dict(stacked.state_dict())
         out, expected = stacked(data.clone()), other(data.clone())

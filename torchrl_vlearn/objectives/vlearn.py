@@ -145,7 +145,8 @@ class VLearnLoss(LossModule):
             residual blocks; otherwise, or with ``False``, by :func:`torch.vmap` over a
             functional call, as TorchRL's losses do. Same values and gradients up to
             rounding; on a CPU at batch 256 it takes about 40% off the critics'
-            forward time. Defaults to ``True``.
+            forward time. An attribute of the same name switches it later. Defaults to
+            ``True``.
         use_prioritized_weights (bool or str, optional): weight the reduction by
             ``priority_weight`` when present (``"auto"`` or ``True``). Defaults to
             ``"auto"``.
@@ -338,11 +339,8 @@ class VLearnLoss(LossModule):
         self.loss_function = loss_function
         self.reduction = reduction
         self.deactivate_vmap = deactivate_vmap
-        self._stacked_value = (
-            stacked_forward(value_network)
-            if stacked_ensemble and not deactivate_vmap
-            else None
-        )
+        self.stacked_ensemble = stacked_ensemble
+        self._stacked_value = stacked_forward(value_network)
         self.use_prioritized_weights = use_prioritized_weights
         self.check_inputs = check_inputs
         self._dist_class, self._dist_kwargs = dist_class, dist_kwargs
@@ -511,7 +509,7 @@ class VLearnLoss(LossModule):
         values = {"value": self._ensemble(states, self.value_network_params)}
         with torch.no_grad():
             target = self.target_value_network_params.data
-            if online_next and self._stacked_value is None:
+            if online_next and not self._uses_stacked_ensemble():
                 # Online and target critics at s' in one vmapped call: stacking the 2N
                 # parameter sets costs less than a second call (stacked matmuls need
                 # neither, so they make two calls and copy nothing).
@@ -551,13 +549,19 @@ class VLearnLoss(LossModule):
         values = self._ensemble(tensordict.select(*self.value_network.in_keys), params)
         return self._combine(values) if combined else values
 
-    def _ensemble(self, states: TensorDictBase, params: TensorDictParams) -> Tensor:
+    def _uses_stacked_ensemble(self) -> bool:
         # The stacked function returns the network's one output; set_keys may since have
         # pointed tensor_keys.value elsewhere, and then vmap reports the missing entry.
-        stacked = self._stacked_value is not None and _as_tuple(
-            self.value_network.out_keys[0]
-        ) == _as_tuple(self.tensor_keys.value)
-        if stacked:
+        return (
+            self.stacked_ensemble
+            and not self.deactivate_vmap
+            and self._stacked_value is not None
+            and _as_tuple(self.value_network.out_keys[0])
+            == _as_tuple(self.tensor_keys.value)
+        )
+
+    def _ensemble(self, states: TensorDictBase, params: TensorDictParams) -> Tensor:
+        if self._uses_stacked_ensemble():
             value = self._stacked_value(states, params)
         else:
             value = self._vmap_value(states, params).get(self.tensor_keys.value)
