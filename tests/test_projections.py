@@ -344,6 +344,53 @@ class TestGaussianProjectionOptimality:
             assert torch.all((cov_d - bound).abs() <= 1e-4 * bound), bound
 
 
+def _kl_solve_inputs(log_ratio_std, bound, seed=0, batch=256, k=38):
+    g = torch.Generator().manual_seed(seed)
+    log_ratio = log_ratio_std * torch.randn(batch, k, generator=g, dtype=torch.float64)
+    eigs = log_ratio.exp()
+    kl_at_zero, _ = pm._kl_cov_of_eta(eigs, torch.zeros(batch, dtype=torch.float64))
+    return eigs, torch.full((batch,), bound, dtype=torch.float64), kl_at_zero
+
+
+class TestKLSolveEarlyStop:
+    """On the CPU in eager mode the Newton loop stops once converged (a free host read)."""
+
+    @settings(max_examples=40, deadline=None)
+    @given(
+        log_ratio_std=st.floats(1e-3, 5.0),
+        log_bound=st.floats(math.log(1e-4), math.log(1.0)),
+        seed=st.integers(0, 2**16),
+    )
+    def test_early_stop_finds_the_fixed_count_root(self, log_ratio_std, log_bound, seed):
+        eigs, bound, kl0 = _kl_solve_inputs(log_ratio_std, math.exp(log_bound), seed, 64)
+        early = pm._solve_kl_multiplier(eigs, bound, 10, kl0, stop_early=True)
+        fixed = pm._solve_kl_multiplier(eigs, bound, 10, kl0, stop_early=False)
+        active = kl0 > bound
+        rel = (early - fixed).abs() / (fixed + 1.0)
+        assert torch.all(rel[active] <= 1e-11)
+
+    def test_early_stop_takes_few_steps_near_the_old_policy(self, monkeypatch):
+        eigs, bound, kl0 = _kl_solve_inputs(0.1, COV_BOUND)
+        steps = []
+        monkeypatch.setattr(
+            pm, "_x_minus_log1p", lambda x: steps.append(1) or x - torch.log1p(x)
+        )
+        pm._solve_kl_multiplier(eigs, bound, 10, kl0)
+        assert 1 <= len(steps) <= 3
+
+    def test_no_early_stop_under_vmap(self, monkeypatch):
+        eigs, bound, kl0 = _kl_solve_inputs(0.1, COV_BOUND)
+        steps = []
+        monkeypatch.setattr(
+            pm, "_x_minus_log1p", lambda x: steps.append(1) or x - torch.log1p(x)
+        )
+        vmapped = torch.vmap(lambda e, b, d: pm._solve_kl_multiplier(e, b, 10, d))
+        batched = vmapped(eigs[None], bound[None], kl0[None])
+        assert len(steps) == 10
+        eager = pm._solve_kl_multiplier(eigs, bound, 10, kl0, stop_early=False)
+        torch.testing.assert_close(batched[0], eager)
+
+
 class TestGaussianProjectionGradients:
     @pytest.mark.parametrize("active", [True, False], ids=["active", "inactive"])
     @pytest.mark.parametrize("cov_type", COV_TYPES)

@@ -288,8 +288,32 @@ def _kl_cov_of_eta(eigs: Tensor, eta: Tensor) -> tuple[Tensor, Tensor]:
     return kl, dkl
 
 
+# Relative size of a Newton step below which the iterate has converged: Newton converges
+# quadratically, so the step after one of 1e-10 (eta + 1) is at float64 round-off.
+_KL_STEP_TOL = 1e-10
+
+
+def _can_stop_early(eigs: Tensor) -> bool:
+    """Whether the KL solve may read its convergence back to Python each step.
+
+    On the CPU in eager mode that read costs microseconds (there is no device to wait for).
+    Under ``torch.compile`` it would break the graph, on a GPU it is a device sync (and
+    illegal in CUDA-graph capture), and under ``torch.func`` transforms it is data-dependent
+    control flow; there the loop keeps its fixed count.
+    """
+    return (
+        eigs.device.type == "cpu"
+        and not torch.compiler.is_compiling()
+        and not torch._C._are_functorch_transforms_active()
+    )
+
+
 def _solve_kl_multiplier(
-    eigs: Tensor, bound: Tensor, iters: int, kl_at_zero: Tensor
+    eigs: Tensor,
+    bound: Tensor,
+    iters: int,
+    kl_at_zero: Tensor,
+    stop_early: bool | None = None,
 ) -> Tensor:
     """Root :math:`\eta^* \ge 0` of ``KL_cov(eta) = bound`` by a fixed number of Newton steps.
 
@@ -301,7 +325,15 @@ def _solve_kl_multiplier(
     solved in one or two steps, and 10 steps reach float64 precision over variance ratios
     of 1e-10..1e10 and bounds up to 1 (measured; cold starts at 0 needed 15). A fixed count
     keeps shapes and control flow static: no host sync, compilable, CUDA-graph safe.
+
+    Where a host read is free (``stop_early``; by default on the CPU in eager mode, see
+    :func:`_can_stop_early`), the loop stops once no row's step exceeds ``_KL_STEP_TOL``
+    relative to ``eta + 1``: the remaining steps would recompute the same root, and the
+    log of every step is most of the projection's cost on a CPU. The root is the fixed
+    count's to float64 round-off.
     """
+    if stop_early is None:
+        stop_early = _can_stop_early(eigs)
     # With S = sum(x - log(1 + x)) = 2 KL and Q = sum(x^2), the Newton step on phi is
     #     eta += (t - phi) / phi' = 2 (eta + 1) S (t sqrt(S / 2) - 1) / Q,   t = bound^-1/2,
     # written out to keep the op count per iteration small (this loop dominates the cost).
@@ -309,12 +341,20 @@ def _solve_kl_multiplier(
     eigs_m1 = eigs - 1.0
     half_target = (0.5 / bound).sqrt()
     tiny = torch.finfo(eigs.dtype).tiny
+    ones = torch.ones_like(eigs)
     for _ in range(iters):
-        excess = eigs_m1 / torch.addcmul(torch.ones_like(eigs), eta.unsqueeze(-1), eigs)
+        excess = eigs_m1 / torch.addcmul(ones, eta.unsqueeze(-1), eigs)
         two_kl = _x_minus_log1p(excess).sum(-1)
         sq = excess.square().sum(-1).clamp_min(tiny)  # 0 only in inactive rows (m = 1)
         step = 2.0 * (eta + 1.0) * two_kl * (half_target * two_kl.sqrt() - 1.0) / sq
-        eta = (eta + step).clamp_min(0.0)
+        new_eta = (eta + step).clamp_min(0.0)
+        # A NaN row never compares converged, so it keeps the fixed count.
+        converged = stop_early and bool(
+            ((new_eta - eta).abs() <= _KL_STEP_TOL * (new_eta + 1.0)).all()
+        )
+        eta = new_eta
+        if converged:
+            break
     return eta
 
 
