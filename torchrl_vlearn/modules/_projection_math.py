@@ -2,7 +2,8 @@
 
 Every function here takes and returns tensors; no tensordict keys, no host synchronisation,
 no data-dependent Python branching, so everything runs under ``torch.compile(fullgraph=True)``
-and inside CUDA graphs. Covariances are given by their square-root parameters:
+and inside CUDA graphs. The one exception is the KL solve's early stop, taken only on the CPU
+in eager mode, where a host read is free (:func:`_can_stop_early`). Covariances are given by their square-root parameters:
 
 - ``"diag"``: ``scale`` is the standard-deviation vector, shape ``(*batch, k)``;
 - ``"full"``: ``scale`` is the lower Cholesky factor :math:`L` with :math:`\\Sigma = LL^\\top`,

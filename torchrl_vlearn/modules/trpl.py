@@ -119,7 +119,7 @@ class GaussianProjection(nn.Module):
     and, for the covariance, a closed-form interpolation (``"frobenius"`` on
     :math:`\Sigma`, ``"w2"`` on :math:`\Sigma^{1/2}`) or, for ``"kl"``,
     :math:`\tilde\Sigma^{-1} = (\eta\Sigma_o^{-1} + \Sigma^{-1})/(\eta + 1)` with the
-    multiplier :math:`\eta` found by a batched, fixed-iteration Newton/bisection solve and
+    multiplier :math:`\eta` found by a batched Newton solve of ``kl_iters`` steps and
     differentiated implicitly. Where a bound holds, the output is the input.
 
     Args:
@@ -132,8 +132,10 @@ class GaussianProjection(nn.Module):
             (``scale`` is the lower Cholesky factor). Defaults to ``"diag"``.
         entropy_control (EntropyControl, optional): entropy bound applied after the
             projection. Defaults to ``None`` (off).
-        kl_iters (int, optional): Newton/bisection steps of the KL multiplier solve.
-            Defaults to ``10``.
+        kl_iters (int, optional): Newton steps of the KL multiplier solve: exactly
+            this many under ``torch.compile``, on a GPU and under ``torch.func``
+            transforms; at most this many on the CPU in eager mode, where the solve stops
+            once converged. Defaults to ``10``.
 
     Examples:
         >>> import torch
@@ -292,7 +294,8 @@ class TRPLProjection(TensorDictModuleBase):
         out_keys (list of NestedKey, optional): projected loc and scale. Defaults to
             ``["proj_loc", "proj_scale"]`` (diag) or ``["proj_loc", "proj_scale_tril"]`` (full).
         entropy_control (EntropyControl, optional): Defaults to ``None`` (off).
-        kl_iters (int, optional): Newton/bisection steps of the KL solve. Defaults to ``10``.
+        kl_iters (int, optional): Newton steps of the KL solve (at most, on the CPU in
+            eager mode; see :class:`GaussianProjection`). Defaults to ``10``.
 
     Examples:
         >>> import torch

@@ -83,7 +83,7 @@ class TRPLProjectionConfig(ConfigBase):
     in_keys: Any = None
     out_keys: Any = None
     entropy_control: Any = None  # an EntropyControlConfig, or None (off)
-    kl_iters: int = 10  # Newton/bisection steps of the KL solve
+    kl_iters: int = 10  # Newton steps of the KL solve (at most, on the CPU in eager mode)
     _target_: str = "torchrl_vlearn.trainers.configs._make_trpl_projection"
 
     def __post_init__(self) -> None:
