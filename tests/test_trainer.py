@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
+import inspect
 import math
 import os
 from pathlib import Path
@@ -25,6 +27,8 @@ from torchrl_vlearn.modules import TRPLProjection
 from torchrl_vlearn.objectives import VLearnLoss
 from torchrl_vlearn.trainers import (
     RandomActionLogProb,
+    TRPLProjectionConfig,
+    VLearnLossConfig,
     random_action_mask,
     uniform_log_prob,
     VLearnOptimizationStepper,
@@ -87,6 +91,16 @@ class TestVLearnConfigs:
         assert "vlearn.yaml" in repo["trainer"]
         assert "trpl.yaml" in repo["projection"]
         assert "sac.yaml" in repo["loss"]  # TorchRL's own, composed alongside
+
+    @pytest.mark.parametrize(
+        "config, target",
+        [(VLearnLossConfig, VLearnLoss), (TRPLProjectionConfig, TRPLProjection)],
+        ids=["loss", "projection"],
+    )
+    def test_configs_have_a_field_for_every_keyword(self, config, target):
+        keywords = set(inspect.signature(target.__init__).parameters) - {"self"}
+        fields = {f.name for f in dataclasses.fields(config)}
+        assert keywords - fields == set()
 
     def test_configs_compose_and_instantiate(self, tmp_path):
         cfg = _compose(tmp_path)

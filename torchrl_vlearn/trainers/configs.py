@@ -113,6 +113,7 @@ class VLearnLossConfig(LossConfig):
     loss_function: str = "l2"
     reduction: str = "mean"
     deactivate_vmap: bool = False
+    stacked_ensemble: bool = True  # critics by stacked matmuls where the network allows
     use_prioritized_weights: Any = "auto"
     check_inputs: bool = True
     gamma: float = 0.99  # discount of the TD(0) targets
