@@ -43,52 +43,27 @@ def table_numbers(path: Path) -> list[float]:
     return [float(x) for row in rows[1:] for x in re.findall(r"\d+\.\d+", row)]
 
 
+def speed_table_numbers(tmp_path: Path, script: str, *args: str) -> list[float]:
+    """Run a speed script once at one repeat of one call; the numbers of its table."""
+    out = tmp_path / f"{script}.md"
+    run_script(
+        f"benchmarks/{script}.py", *args, "--repeats", "1", "--calls", "1", "--out", str(out)
+    )
+    return table_numbers(out)
+
+
 class TestBenchmarkScripts:
     def test_update_speed_writes_finite_table(self, tmp_path):
-        out = tmp_path / "update_speed.md"
-        run_script(
-            "benchmarks/update_speed.py",
-            "--sizes",
-            "cheetah",
-            "--repeats",
-            "1",
-            "--calls",
-            "1",
-            "--out",
-            str(out),
-        )
-        numbers = table_numbers(out)
+        numbers = speed_table_numbers(tmp_path, "update_speed", "--sizes", "cheetah")
         assert numbers and all(math.isfinite(x) and x > 0 for x in numbers)
 
     def test_critic_step_speed_writes_finite_table(self, tmp_path):
-        out = tmp_path / "critic_step_speed.md"
-        run_script(
-            "benchmarks/critic_step_speed.py",
-            "--repeats",
-            "1",
-            "--calls",
-            "1",
-            "--out",
-            str(out),
-        )
-        numbers = table_numbers(out)
+        numbers = speed_table_numbers(tmp_path, "critic_step_speed")
         assert len(numbers) == 2 * 7  # two cases, seven numbers each
         assert all(math.isfinite(x) and x > 0 for x in numbers)
 
     def test_projection_speed_writes_finite_table(self, tmp_path):
-        out = tmp_path / "projection_speed.md"
-        run_script(
-            "benchmarks/projection_speed.py",
-            "--dims",
-            "2",
-            "--repeats",
-            "1",
-            "--calls",
-            "1",
-            "--out",
-            str(out),
-        )
-        numbers = table_numbers(out)
+        numbers = speed_table_numbers(tmp_path, "projection_speed", "--dims", "2")
         assert len(numbers) >= 7 and all(math.isfinite(x) and x > 0 for x in numbers)
 
     @pytest.mark.slow

@@ -348,7 +348,7 @@ def _kl_solve_inputs(log_ratio_std, bound, seed=0, batch=256, k=38):
     g = torch.Generator().manual_seed(seed)
     log_ratio = log_ratio_std * torch.randn(batch, k, generator=g, dtype=torch.float64)
     eigs = log_ratio.exp()
-    kl_at_zero, _ = pm._kl_cov_of_eta(eigs, torch.zeros(batch, dtype=torch.float64))
+    kl_at_zero = 0.5 * (eigs - 1.0 - log_ratio).sum(-1)  # KL_cov at eta = 0
     return eigs, torch.full((batch,), bound, dtype=torch.float64), kl_at_zero
 
 
@@ -369,21 +369,22 @@ class TestKLSolveEarlyStop:
         rel = (early - fixed).abs() / (fixed + 1.0)
         assert torch.all(rel[active] <= 1e-11)
 
-    def test_early_stop_takes_few_steps_near_the_old_policy(self, monkeypatch):
-        eigs, bound, kl0 = _kl_solve_inputs(0.1, COV_BOUND)
-        steps = []
+    @pytest.fixture
+    def steps(self, monkeypatch):
+        """Records the solve's Newton steps (one ``_x_minus_log1p`` call each)."""
+        calls = []
         monkeypatch.setattr(
-            pm, "_x_minus_log1p", lambda x: steps.append(1) or x - torch.log1p(x)
+            pm, "_x_minus_log1p", lambda x: calls.append(1) or x - torch.log1p(x)
         )
+        return calls
+
+    def test_early_stop_takes_few_steps_near_the_old_policy(self, steps):
+        eigs, bound, kl0 = _kl_solve_inputs(0.1, COV_BOUND)
         pm._solve_kl_multiplier(eigs, bound, 10, kl0)
         assert 1 <= len(steps) <= 3
 
-    def test_no_early_stop_under_vmap(self, monkeypatch):
+    def test_no_early_stop_under_vmap(self, steps):
         eigs, bound, kl0 = _kl_solve_inputs(0.1, COV_BOUND)
-        steps = []
-        monkeypatch.setattr(
-            pm, "_x_minus_log1p", lambda x: steps.append(1) or x - torch.log1p(x)
-        )
         vmapped = torch.vmap(lambda e, b, d: pm._solve_kl_multiplier(e, b, 10, d))
         batched = vmapped(eigs[None], bound[None], kl0[None])
         assert len(steps) == 10

@@ -3,7 +3,8 @@
 Every function here takes and returns tensors; no tensordict keys, no host synchronisation,
 no data-dependent Python branching, so everything runs under ``torch.compile(fullgraph=True)``
 and inside CUDA graphs. The one exception is the KL solve's early stop, taken only on the CPU
-in eager mode, where a host read is free (:func:`_can_stop_early`). Covariances are given by their square-root parameters:
+in eager mode, where a host read is free (:func:`_can_stop_early`). Covariances are given by
+their square-root parameters:
 
 - ``"diag"``: ``scale`` is the standard-deviation vector, shape ``(*batch, k)``;
 - ``"full"``: ``scale`` is the lower Cholesky factor :math:`L` with :math:`\\Sigma = LL^\\top`,
@@ -316,7 +317,7 @@ def _solve_kl_multiplier(
     kl_at_zero: Tensor,
     stop_early: bool | None = None,
 ) -> Tensor:
-    """Root :math:`\eta^* \ge 0` of ``KL_cov(eta) = bound`` by a fixed number of Newton steps.
+    """Root :math:`\eta^* \ge 0` of ``KL_cov(eta) = bound`` by at most ``iters`` Newton steps.
 
     Newton runs on :math:`\phi(\eta) = \mathrm{KL}(\eta)^{-1/2}`, which becomes linear for
     large :math:`\eta` (KL ~ C / eta^2). It starts at
