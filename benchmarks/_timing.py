@@ -8,18 +8,36 @@ from pathlib import Path
 from typing import Callable
 
 
-def time_call(fn: Callable[[], object], *, calls: int, burn_in: int = 3) -> float:
-    """Seconds per call of ``fn``, averaged over ``calls`` calls after ``burn_in`` calls."""
+def time_call(
+    fn: Callable[[], object],
+    *,
+    calls: int,
+    burn_in: int = 3,
+    synchronize: Callable[[], None] | None = None,
+) -> float:
+    """Seconds per call of ``fn``, averaged over ``calls`` calls after ``burn_in`` calls.
+
+    ``synchronize`` (e.g. ``torch.cuda.synchronize``) waits for work queued on a device,
+    before the clock starts and before it stops: GPU calls return before their kernels end.
+    """
+    sync = synchronize or (lambda: None)
     for _ in range(burn_in):
         fn()
+    sync()
     start = time.perf_counter()
     for _ in range(calls):
         fn()
+    sync()
     return (time.perf_counter() - start) / calls
 
 
 def median_alternating(
-    fns: dict[str, Callable[[], object]], *, repeats: int, calls: int
+    fns: dict[str, Callable[[], object]],
+    *,
+    repeats: int,
+    calls: int,
+    burn_in: int = 3,
+    synchronize: Callable[[], None] | None = None,
 ) -> dict[str, float]:
     """Median seconds per call of each function, the functions alternating every repeat.
 
@@ -28,10 +46,12 @@ def median_alternating(
     """
     samples: dict[str, list[float]] = {name: [] for name in fns}
     for name, fn in fns.items():  # burn-in (and compilation) before any timing
-        time_call(fn, calls=1, burn_in=3)
+        time_call(fn, calls=1, burn_in=burn_in, synchronize=synchronize)
     for _ in range(repeats):
         for name, fn in fns.items():
-            samples[name].append(time_call(fn, calls=calls, burn_in=0))
+            samples[name].append(
+                time_call(fn, calls=calls, burn_in=0, synchronize=synchronize)
+            )
     return {name: statistics.median(values) for name, values in samples.items()}
 
 

@@ -25,6 +25,15 @@ def run_script(*args: str) -> None:
     )
 
 
+def usage_error(*args: str) -> str:
+    """The message of a script that refuses its arguments (argparse's exit status 2)."""
+    result = subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 2, result.stderr
+    return result.stderr
+
+
 def import_benchmark(name: str):
     """A script of ``benchmarks/`` as a module (the folder is not a package)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -56,6 +65,15 @@ class TestBenchmarkScripts:
     def test_update_speed_writes_finite_table(self, tmp_path):
         numbers = speed_table_numbers(tmp_path, "update_speed", "--sizes", "cheetah")
         assert numbers and all(math.isfinite(x) and x > 0 for x in numbers)
+
+    def test_update_speed_refuses_cuda_graphs_on_cpu(self):
+        error = usage_error("benchmarks/update_speed.py", "--cudagraphs")
+        assert "--cudagraphs records CUDA graphs and needs --device cuda" in error
+
+    @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+    def test_update_speed_names_missing_cuda_device(self):
+        error = usage_error("benchmarks/update_speed.py", "--device", "cuda")
+        assert "--device cuda: torch.cuda.is_available() is False" in error
 
     def test_critic_step_speed_writes_finite_table(self, tmp_path):
         numbers = speed_table_numbers(tmp_path, "critic_step_speed")
