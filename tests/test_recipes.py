@@ -748,6 +748,13 @@ class TestCriticUpdates:
             sac_train.main(cfg)
 
 
+def test_vlearn_recipe_passes_the_policy_gradient_estimator_to_the_loss(tmp_path):
+    loss, _ = make_vlearn_loss(
+        tmp_path, "loss.policy_gradient=dual_clip", "loss.dual_clip=2.5"
+    )
+    assert (loss.policy_gradient, loss.dual_clip) == ("dual_clip", 2.5)
+
+
 class TestEntropyControl:
 
     def test_off_by_default(self, tmp_path):

@@ -96,6 +96,19 @@ def hand_batch(actor) -> TensorDict:
     return batch
 
 
+def hand_log_prob_and_advantage(loss, batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """log pi~(a|s) (with gradient) and A = r + gamma (1 - term) min V(s') - min V(s)
+    of ``hand_batch``, written out from SPEC §4."""
+    log_prob = loss.policy_params(batch.clone())["proj_log_prob"]
+    values = loss.state_values(batch).min(0).values
+    next_values = loss.state_values(batch["next"]).min(0).values
+    alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
+    advantage = (
+        batch["next", "reward"].squeeze(-1) + GAMMA * alive * next_values
+    ).detach() - values.detach()
+    return log_prob, advantage
+
+
 class TestVLearnLoss:
     @pytest.mark.parametrize("family", ["normal", "tanh", "full"])
     @pytest.mark.parametrize("with_projection", [False, True])
@@ -292,17 +305,10 @@ class TestVLearnLoss:
             )
             out = loss(batch.clone())
             params = list(loss.actor_network_params.values(True, True))
-            policy = loss.policy_params(batch.clone())
-            log_prob = policy["proj_log_prob"]
+            log_prob, advantage = hand_log_prob_and_advantage(loss, batch)
             rho = torch.minimum(
                 (log_prob - batch["action_log_prob"]).exp(), torch.tensor(1.5)
             )
-            values = loss.state_values(batch).min(0).values
-            next_values = loss.state_values(batch["next"]).min(0).values
-            alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
-            advantage = (
-                batch["next", "reward"].squeeze(-1) + GAMMA * alive * next_values
-            ).detach() - values.detach()
             # the score-function form: rho_bar * grad log pi~ * A, for every sample
             score = -(rho.detach() * log_prob * advantage).mean()
             outs[estimator] = out["loss_actor"].detach()
@@ -318,6 +324,52 @@ class TestVLearnLoss:
             torch.allclose(a, b)
             for a, b in zip(grads["ratio"], grads["truncated_score"])
         )
+
+    @pytest.mark.parametrize("with_projection", [False, True])
+    def test_vlearn_loss_dual_clip_truncates_negative_advantages_at_dual_clip(
+        self, tiny_actor, tiny_critic, with_projection
+    ):
+        batch = hand_batch(tiny_actor)  # ratios 2.7, 0.61, 0.14, 1.22
+        projection = make_projection() if with_projection else None
+        loss = make_loss(
+            tiny_actor,
+            tiny_critic,
+            projection=projection,
+            policy_gradient="dual_clip",
+            dual_clip=2.0,
+        )
+        out = loss(batch.clone())
+        log_prob, advantage = hand_log_prob_and_advantage(loss, batch)
+        assert (advantage < 0).any() and (advantage >= 0).any()
+        ratio = (log_prob - batch["action_log_prob"]).exp()
+        # truncated at 1 (ratio_clip) where A >= 0, at 2 (dual_clip) where A < 0; a
+        # truncated sample keeps its value and loses its gradient
+        cap = torch.where(advantage < 0, 2.0, 1.0)
+        rho = torch.where(ratio <= cap, ratio, cap)
+        expected = -(rho * advantage).mean()
+        torch.testing.assert_close(out["loss_actor"], expected)
+        params = list(loss.actor_network_params.values(True, True))
+        for grad, expected_grad in zip(
+            torch.autograd.grad(out["loss_actor"], params),
+            torch.autograd.grad(expected, params),
+        ):
+            torch.testing.assert_close(grad, expected_grad)
+
+    def test_vlearn_loss_dual_clip_at_ratio_clip_is_the_ratio_estimator(
+        self, tiny_actor, tiny_critic
+    ):
+        batch = hand_batch(tiny_actor)
+        grads, values = [], []
+        for options in ({}, {"policy_gradient": "dual_clip", "dual_clip": 1.5}):
+            torch.manual_seed(0)  # the same critics for both estimators
+            loss = make_loss(tiny_actor, tiny_critic, ratio_clip=1.5, **options)
+            out = loss(batch.clone())
+            values.append(out["loss_actor"])
+            params = list(loss.actor_network_params.values(True, True))
+            grads.append(torch.autograd.grad(out["loss_actor"], params))
+        torch.testing.assert_close(values[1], values[0])
+        for grad, expected in zip(*grads[::-1]):
+            torch.testing.assert_close(grad, expected)
 
     @pytest.mark.parametrize("with_projection", [False, True])
     def test_vlearn_loss_gradient_routing(
@@ -689,7 +741,12 @@ class TestVLearnLossInputs:
             ),
             (
                 {"policy_gradient": "reinforce"},
-                r"policy_gradient='reinforce'; choose one of \['ratio', 'truncated_score'\]",
+                r"policy_gradient='reinforce'; choose one of "
+                r"\['ratio', 'truncated_score', 'dual_clip'\]",
+            ),
+            (
+                {"policy_gradient": "dual_clip", "dual_clip": 0.5},
+                r"dual_clip=0.5: .* at least ratio_clip=1.0",
             ),
         ],
         ids=[
@@ -700,6 +757,7 @@ class TestVLearnLossInputs:
             "num_value_nets",
             "ensemble_reduction",
             "policy_gradient",
+            "dual_clip",
         ],
     )
     def test_vlearn_loss_rejects_bad_options(

@@ -177,6 +177,7 @@ def make_loss_module(
         advantage_normalization=lc.advantage_normalization,
         ensemble_reduction=lc.ensemble_reduction,
         policy_gradient=lc.policy_gradient,
+        dual_clip=lc.dual_clip,
         entropy_coef=lc.entropy_coef,
     )
     loss.make_value_estimator(gamma=lc.gamma)

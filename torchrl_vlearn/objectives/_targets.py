@@ -119,4 +119,4 @@ _ENSEMBLE_REDUCTIONS = {"min": _ensemble_min, "mean": _ensemble_mean}
 
 # The actor's estimators (VLearnLoss(policy_gradient=...)): differentiate the truncated
 # ratio (SPEC §4), or weight the score by the detached truncated ratio (IMPALA).
-_POLICY_GRADIENTS = ("ratio", "truncated_score")
+_POLICY_GRADIENTS = ("ratio", "truncated_score", "dual_clip")

@@ -128,7 +128,17 @@ class VLearnLoss(LossModule):
             :math:`\bar\rho\,\nabla\log\tilde\pi(a|s)\,\hat A`: the same value and
             the same gradient where :math:`\rho < \epsilon_\rho`, and a gradient of
             weight :math:`\epsilon_\rho` where the ratio is truncated (the trust
-            region, not the truncation, then limits the step). Defaults to ``"ratio"``.
+            region, not the truncation, then limits the step). ``"dual_clip"`` (the
+            pessimism of dual-clip PPO) truncates the ratio at :math:`\epsilon_\rho`
+            where :math:`\hat A \ge 0`, as ``"ratio"`` does, but at ``dual_clip`` where
+            :math:`\hat A < 0`: a sample the projected policy already prefers to the
+            behaviour policy (:math:`\rho > \epsilon_\rho`) still has its probability
+            pushed down when its advantage is negative, and no sample is pushed up
+            past the truncation. Defaults to ``"ratio"``.
+        dual_clip (float, optional): the truncation of the ratio for negative
+            advantages under ``policy_gradient="dual_clip"``, :math:`\ge\epsilon_\rho`
+            (equal: the ``"ratio"`` estimator). Unused by the other estimators.
+            Defaults to ``3.0``.
         entropy_coef (float, optional): weight of the bonus ``loss_entropy`` :math:`=
             -c\,H(\tilde\pi)`; the entry exists only if positive. Defaults to ``0.0``.
         loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"`` for the
@@ -280,6 +290,7 @@ class VLearnLoss(LossModule):
         advantage_normalization: bool = False,
         ensemble_reduction: str = "min",
         policy_gradient: str = "ratio",
+        dual_clip: float = 3.0,
         entropy_coef: float = 0.0,
         loss_function: str = "l2",
         reduction: str = "mean",
@@ -312,6 +323,11 @@ class VLearnLoss(LossModule):
                 f"policy_gradient={policy_gradient!r}; choose one of "
                 f"{list(_POLICY_GRADIENTS)} (SPEC §4 uses 'ratio')."
             )
+        if policy_gradient == "dual_clip" and not dual_clip >= ratio_clip:
+            raise ValueError(
+                f"dual_clip={dual_clip!r}: the negative-advantage truncation must be at "
+                f"least ratio_clip={ratio_clip!r} (equal gives the 'ratio' estimator)."
+            )
         super().__init__()
         self.convert_to_functional(
             actor_network, "actor_network", create_target_params=True
@@ -336,6 +352,7 @@ class VLearnLoss(LossModule):
         self.ensemble_reduction = ensemble_reduction
         self._combine = _ENSEMBLE_REDUCTIONS[ensemble_reduction]
         self.policy_gradient = policy_gradient
+        self.dual_clip = float(dual_clip)
         self.loss_function = loss_function
         self.reduction = reduction
         self.deactivate_vmap = deactivate_vmap
@@ -634,12 +651,15 @@ class VLearnLoss(LossModule):
                 used = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
         keys = self.tensor_keys
         log_prob = policy.get(keys.proj_log_prob)
-        ratio = importance_weights(
-            log_prob, tensordict.get(keys.behaviour_log_prob), self.ratio_clip
-        )
+        behaviour = tensordict.get(keys.behaviour_log_prob)
+        ratio = importance_weights(log_prob, behaviour, self.ratio_clip)
         if self.policy_gradient == "truncated_score":
             # value rho_bar, gradient rho_bar * grad log pi~: truncated samples still pull
             ratio = ratio.detach() * torch.exp(log_prob - log_prob.detach())
+        elif self.policy_gradient == "dual_clip":
+            # pessimistic: a bad action the policy already favours is still pushed down
+            negative = importance_weights(log_prob, behaviour, self.dual_clip)
+            ratio = torch.where(used < 0, negative, ratio)
         loss = self._reduce_loss(
             -ratio * used, tensordict, weights=self._priority(tensordict)
         )

@@ -108,7 +108,8 @@ class VLearnLossConfig(LossConfig):
     trust_region_coef: float = 1.0  # alpha_TR
     advantage_normalization: bool = False
     ensemble_reduction: str = "min"  # "min" (SPEC §3) or "mean"
-    policy_gradient: str = "ratio"  # "ratio" (SPEC §4) or "truncated_score"
+    policy_gradient: str = "ratio"  # "ratio" (SPEC §4), "truncated_score", "dual_clip"
+    dual_clip: float = 3.0  # ratio truncation for negative advantages ("dual_clip")
     entropy_coef: float = 0.0
     loss_function: str = "l2"
     reduction: str = "mean"
