@@ -10,6 +10,10 @@ a markdown table)::
     nohup python benchmarks/learning.py --results results/learning > learning.log 2>&1 &
     python -m torchrl_vlearn.plot results/learning/* --out docs/figures/learning
 
+``--archive docs/data/runs`` also copies each finished run's config, evaluations and scalars
+there (a few hundred kB, without checkpoints or videos), where they can be committed: a
+results directory is not in the repository and has been lost with the machine before.
+
 Defaults are the issue's set: cheetah-run, humanoid-stand, dog-stand at action repeat 2,
 200k frames, 3 seeds of Vlearn and SAC, V-trace on dog-stand. Any further arguments after
 ``--`` are hydra overrides passed to every run (e.g. ``-- projection.mean_bound=0.1``).
@@ -25,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import shutil
 import subprocess
 import sys
 import time
@@ -94,6 +99,8 @@ def run_one(job, args, overrides) -> str:
     algo, task, seed = job
     run_dir = args.results / f"{args.label or algo}_{task}_s{seed}"
     if (run_dir / "DONE").exists():
+        if args.archive and not (args.archive / run_dir.name).exists():
+            archive_run(run_dir, args.archive)  # finished before --archive was given
         return f"skip {run_dir.name} (done)"
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = run_command(algo, task, seed, run_dir, args, overrides)
@@ -104,8 +111,24 @@ def run_one(job, args, overrides) -> str:
         code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
     if code == 0:
         (run_dir / "DONE").write_text(f"{time.time() - start:.0f} s\n")
+        if args.archive:
+            archive_run(run_dir, args.archive)
         return f"done {run_dir.name} in {time.time() - start:.0f} s"
     return f"FAILED {run_dir.name} (exit {code}; see {run_dir / 'stdout.log'})"
+
+
+def archive_run(run_dir: Path, archive: Path) -> Path:
+    """Copy what the plot and diagnostics commands read (``config.yaml``, ``eval.csv``,
+    ``scalars/``) into ``archive/<run name>/``: a few hundred kB that can be committed, where
+    the run directory itself (checkpoints with the replay buffer, videos) cannot."""
+    target = archive / run_dir.name
+    if target.exists():
+        shutil.rmtree(target)
+    target.mkdir(parents=True)
+    for name in ("config.yaml", "eval.csv"):
+        shutil.copy2(run_dir / name, target / name)
+    shutil.copytree(run_dir / "scalars", target / "scalars")
+    return target
 
 
 def main():
@@ -137,6 +160,13 @@ def main():
     parser.add_argument("--action-repeat", type=int, default=2)
     parser.add_argument("--checkpoint-every", type=int, default=20_000)
     parser.add_argument("--warmup-transitions", type=int, default=10_000)
+    parser.add_argument(
+        "--archive",
+        type=Path,
+        default=None,
+        help="copy each finished run's config, evaluations and scalars (no checkpoints, "
+        "no videos) into this directory, e.g. docs/data/runs, to commit them",
+    )
     parser.add_argument(
         "--jobs", type=int, default=1, help="runs at a time (each uses num_threads)"
     )

@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib
 import math
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
+from torchrl_vlearn import plot
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,6 +104,8 @@ class TestBenchmarkScripts:
             "600",
             "--warmup-transitions",
             "100",
+            "--archive",
+            str(tmp_path / "archive"),
             "--",
             "collector.frames_per_batch=200",
             "network.hidden_sizes=[16,16]",
@@ -117,7 +122,16 @@ class TestBenchmarkScripts:
         state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
         rows = state["replay_buffer"]["_storage"]["filled_rows"]
         assert rows.shape == (600 // 2,)  # every transition, at action repeat 2
-        # A second call finds the run finished and does not run it again.
+        # The archived copy holds what the plot reads, and nothing heavy.
+        archived = tmp_path / "archive" / run_dir.name
+        assert (archived / "eval.csv").read_text() == (run_dir / "eval.csv").read_text()
+        assert (archived / "scalars" / "train" / "ess.csv").exists()
+        assert not (archived / "checkpoints").exists()
+        [[run]] = plot.load_runs([str(archived)]).values()
+        assert run["dir"] == str(archived) and run["returns"].size == 1
+        # A second call finds the run finished and does not run it again; it archives a
+        # finished run that is not archived yet.
+        shutil.rmtree(archived)
         out = subprocess.run(
             [sys.executable, *args],
             cwd=ROOT,
@@ -126,6 +140,7 @@ class TestBenchmarkScripts:
             text=True,
         )
         assert "skip vlearn_cartpole-swingup_s0 (done)" in out.stdout
+        assert (archived / "eval.csv").read_text() == (run_dir / "eval.csv").read_text()
 
 
 def test_diagnostics_plot_reads_the_logged_scalars(tmp_path):
