@@ -10,7 +10,7 @@ a markdown table)::
     nohup python benchmarks/learning.py --results results/learning > learning.log 2>&1 &
     python -m torchrl_vlearn.plot results/learning/* --out docs/figures/learning
 
-``--archive docs/data/runs`` also copies each finished run's config, evaluations and scalars
+``--archive docs/data/learning_runs`` also copies each finished run's config, evaluations and scalars
 there (a few hundred kB, without checkpoints or videos), where they can be committed: a
 results directory is not in the repository and has been lost with the machine before.
 
@@ -165,7 +165,7 @@ def main():
         type=Path,
         default=None,
         help="copy each finished run's config, evaluations and scalars (no checkpoints, "
-        "no videos) into this directory, e.g. docs/data/runs, to commit them",
+        "no videos) into this directory, e.g. docs/data/learning_runs, to commit them",
     )
     parser.add_argument(
         "--jobs", type=int, default=1, help="runs at a time (each uses num_threads)"
