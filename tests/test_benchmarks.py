@@ -284,3 +284,17 @@ def test_gradient_noise_adam_preconditioner_refuses_an_unstepped_optimiser():
     group = OptimizerGroup("critic", (), [param], torch.optim.Adam([param]))
     with pytest.raises(ValueError, match="no Adam state"):
         gradient_noise.adam_preconditioner(group)
+
+
+def test_the_documented_run_archive_is_not_git_ignored():
+    """``--archive docs/data/learning_runs`` exists so that runs can be committed; a
+    ``.gitignore`` pattern such as ``runs/`` would silently keep them out."""
+    if not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    learning = import_benchmark("learning")
+    archive = re.search(r"--archive (\S+)``", learning.__doc__).group(1)
+    probe = f"{archive}/vlearn_dog-stand_s0/scalars/train/ess.csv"
+    ignored = subprocess.run(
+        ["git", "check-ignore", "-q", probe], cwd=ROOT, capture_output=True
+    )
+    assert ignored.returncode == 1, f"{probe} is git-ignored: {ignored.stdout!r}"
