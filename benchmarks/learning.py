@@ -10,9 +10,10 @@ a markdown table)::
     nohup python benchmarks/learning.py --results results/learning > learning.log 2>&1 &
     python -m torchrl_vlearn.plot results/learning/* --out docs/figures/learning
 
-``--archive docs/data/learning_runs`` also copies each finished run's config, evaluations and scalars
-there (a few hundred kB, without checkpoints or videos), where they can be committed: a
-results directory is not in the repository and has been lost with the machine before.
+``--archive docs/data/learning_runs`` also copies each finished run's config, evaluations
+and scalars there (a few hundred kB, without checkpoints or videos), where they can be
+committed: a results directory is not in the repository and has been lost with the machine
+before.
 
 Defaults are the issue's set: cheetah-run, humanoid-stand, dog-stand at action repeat 2,
 200k frames, 3 seeds of Vlearn and SAC, V-trace on dog-stand. Any further arguments after
