@@ -120,8 +120,8 @@ def run_one(job, args, overrides) -> str:
 
 def archive_run(run_dir: Path, archive: Path) -> Path:
     """Copy what the plot and diagnostics commands read (``config.yaml``, ``eval.csv``,
-    ``scalars/``) into ``archive/<run name>/``: a few hundred kB that can be committed, where
-    the run directory itself (checkpoints with the replay buffer, videos) cannot."""
+    ``scalars/``) into ``archive/<run name>/``: a few hundred kB that can be committed,
+    where the run directory itself (checkpoints with the replay buffer, videos) cannot."""
     target = archive / run_dir.name
     if target.exists():
         shutil.rmtree(target)
