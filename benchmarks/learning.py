@@ -11,9 +11,9 @@ a markdown table)::
     python -m torchrl_vlearn.plot results/learning/* --out docs/figures/learning
 
 ``--archive docs/data/learning_runs`` also copies each finished run's config, evaluations
-and scalars there (a few hundred kB, without checkpoints or videos), where they can be
-committed: a results directory is not in the repository and has been lost with the machine
-before.
+and scalars to ``docs/data/learning_runs/<results directory name>/<run>/`` (a few hundred
+kB, without checkpoints or videos), where they can be committed: a results directory is not
+in the repository and has been lost with the machine before.
 
 Defaults are the issue's set: cheetah-run, humanoid-stand, dog-stand at action repeat 2,
 200k frames, 3 seeds of Vlearn and SAC, V-trace on dog-stand. Any further arguments after
@@ -100,7 +100,7 @@ def run_one(job, args, overrides) -> str:
     algo, task, seed = job
     run_dir = args.results / f"{args.label or algo}_{task}_s{seed}"
     if (run_dir / "DONE").exists():
-        if args.archive and not (args.archive / run_dir.name).exists():
+        if args.archive and not archived_path(run_dir, args.archive).exists():
             archive_run(run_dir, args.archive)  # finished before --archive was given
         return f"skip {run_dir.name} (done)"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -118,11 +118,18 @@ def run_one(job, args, overrides) -> str:
     return f"FAILED {run_dir.name} (exit {code}; see {run_dir / 'stdout.log'})"
 
 
+def archived_path(run_dir: Path, archive: Path) -> Path:
+    """``archive/<results directory name>/<run name>``: the results directory is part of
+    the name because run names repeat across budgets (``results/learning`` at 100k frames
+    and ``results/learning200k`` both hold a ``vlearn-fast_dog-stand_s0``)."""
+    return archive / run_dir.parent.name / run_dir.name
+
+
 def archive_run(run_dir: Path, archive: Path) -> Path:
     """Copy what the plot and diagnostics commands read (``config.yaml``, ``eval.csv``,
-    ``scalars/``) into ``archive/<run name>/``: a few hundred kB that can be committed,
+    ``scalars/``) to :func:`archived_path`: a few hundred kB that can be committed,
     where the run directory itself (checkpoints with the replay buffer, videos) cannot."""
-    target = archive / run_dir.name
+    target = archived_path(run_dir, archive)
     if target.exists():
         shutil.rmtree(target)
     target.mkdir(parents=True)

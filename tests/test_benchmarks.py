@@ -123,7 +123,7 @@ class TestBenchmarkScripts:
         rows = state["replay_buffer"]["_storage"]["filled_rows"]
         assert rows.shape == (600 // 2,)  # every transition, at action repeat 2
         # The archived copy holds what the plot reads, and nothing heavy.
-        archived = tmp_path / "archive" / run_dir.name
+        archived = tmp_path / "archive" / tmp_path.name / run_dir.name
         assert (archived / "eval.csv").read_text() == (run_dir / "eval.csv").read_text()
         assert (archived / "scalars" / "train" / "ess.csv").exists()
         assert not (archived / "checkpoints").exists()
@@ -286,6 +286,25 @@ def test_gradient_noise_adam_preconditioner_refuses_an_unstepped_optimiser():
         gradient_noise.adam_preconditioner(group)
 
 
+def test_archived_runs_of_two_results_directories_do_not_overwrite_each_other(tmp_path):
+    """The same run name at two frame budgets (``results/learning`` and
+    ``results/learning200k``) is archived twice, not once over the other."""
+    learning = import_benchmark("learning")
+    archive = tmp_path / "archive"
+    for budget in ("learning", "learning200k"):
+        run_dir = tmp_path / budget / "vlearn-fast_dog-stand_s0"
+        (run_dir / "scalars" / "train").mkdir(parents=True)
+        (run_dir / "config.yaml").write_text("seed: 0\n")
+        (run_dir / "eval.csv").write_text(f"frames\n{budget}\n")
+        (run_dir / "scalars" / "train" / "ess.csv").write_text("step,value\n")
+        (run_dir / "checkpoints").mkdir()
+        learning.archive_run(run_dir, archive)
+    for budget in ("learning", "learning200k"):
+        archived = archive / budget / "vlearn-fast_dog-stand_s0"
+        assert (archived / "eval.csv").read_text() == f"frames\n{budget}\n"
+        assert not (archived / "checkpoints").exists()
+
+
 def test_the_documented_run_archive_is_not_git_ignored():
     """``--archive docs/data/learning_runs`` exists so that runs can be committed; a
     ``.gitignore`` pattern such as ``runs/`` would silently keep them out."""
@@ -293,7 +312,7 @@ def test_the_documented_run_archive_is_not_git_ignored():
         pytest.skip("not a git checkout")
     learning = import_benchmark("learning")
     archive = re.search(r"--archive (\S+)``", learning.__doc__).group(1)
-    probe = f"{archive}/vlearn_dog-stand_s0/scalars/train/ess.csv"
+    probe = f"{archive}/learning/vlearn_dog-stand_s0/scalars/train/ess.csv"
     ignored = subprocess.run(
         ["git", "check-ignore", "-q", probe], cwd=ROOT, capture_output=True
     )
