@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _timing import emit_table, median_alternating  # noqa: E402
 from update_speed import count_flops, make_batch  # noqa: E402
 
-from recipes.common import _make_critic_update  # noqa: E402
+from recipes.common.loop import _make_critic_update  # noqa: E402
 from recipes.vlearn.train import make_agent  # noqa: E402
 
 # name -> (obs dim, action dim, recipe overrides)

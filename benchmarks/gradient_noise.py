@@ -40,12 +40,14 @@ from omegaconf import OmegaConf
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from recipes.common import (  # noqa: E402
-    _make_observation_norm,
-    _normalize_transitions,
-    _restore,
     load_checkpoint,
     make_environment,
     make_replay_buffer,
+)
+from recipes.common.loop import (  # noqa: E402
+    _make_observation_norm,
+    _normalize_transitions,
+    _restore,
 )
 
 

@@ -22,9 +22,11 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 from torchrl_vlearn.data import uniform_log_prob
+from torchrl_vlearn.modules import ResidualBlock
 import yaml
 from hydra import compose, initialize_config_dir
 from recipes import common
+from recipes.common import loop, networks
 from recipes.common import CheckpointError
 from recipes.sac import train as sac_train
 from recipes.vlearn import train as vlearn_train
@@ -463,8 +465,8 @@ class TestNetworkOptions:
             "network.hidden_sizes=[16,16]",
             "network.residual_expansion=2",
         )
-        net = common._mlp(5, 3, cfg.network)
-        blocks = [m for m in net if isinstance(m, common.ResidualBlock)]
+        net = networks._mlp(5, 3, cfg.network)
+        blocks = [m for m in net if isinstance(m, ResidualBlock)]
         assert len(blocks) == 2
         assert isinstance(net[-2], torch.nn.LayerNorm) and net[-1].out_features == 3
         assert blocks[0].body[1].out_features == 32  # widened by the expansion
@@ -482,7 +484,7 @@ class TestNetworkOptions:
             "network.hidden_sizes=[16,32]",
         )
         with pytest.raises(ValueError, match=r"equal widths.*\[16, 32\]"):
-            common._mlp(5, 3, cfg.network)
+            networks._mlp(5, 3, cfg.network)
 
     def test_residual_critic_with_unequal_widths_names_the_critic_key(self, tmp_path):
         cfg = make_cfg(
@@ -511,8 +513,8 @@ class TestNetworkOptions:
         action_dim = None if recipe == "vlearn" else 1
         critic = common.make_critic(cfg.network, 5, action_dim)
         actor = common.make_actor(cfg.network, 5, Bounded(-1.0, 1.0, shape=(1,)))
-        critic_blocks = [m for m in critic.modules() if isinstance(m, common.ResidualBlock)]
-        actor_blocks = [m for m in actor.modules() if isinstance(m, common.ResidualBlock)]
+        critic_blocks = [m for m in critic.modules() if isinstance(m, ResidualBlock)]
+        actor_blocks = [m for m in actor.modules() if isinstance(m, ResidualBlock)]
         assert [b.body[0].normalized_shape for b in critic_blocks] == [(24,), (24,)]
         assert [b.body[0].normalized_shape for b in actor_blocks] == [(16,)]
 
@@ -524,7 +526,7 @@ class TestNetworkOptions:
     def test_unknown_architecture_names_the_choices(self, tmp_path):
         cfg = make_cfg("vlearn", tmp_path, "network.architecture=transformer")
         with pytest.raises(ValueError, match=r"'transformer'.*'mlp', 'residual'"):
-            common._mlp(5, 3, cfg.network)
+            networks._mlp(5, 3, cfg.network)
 
     @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
     def test_observation_norm_run_keeps_raw_data_and_checkpoints_statistics(
@@ -720,7 +722,7 @@ class TestCriticUpdates:
             "target_value_network_params",
         )
         before = {n: getattr(loss, n).data.clone() for n in names}
-        step = common._make_critic_update(agent, 40.0, None, prioritized=False)
+        step = loop._make_critic_update(agent, 40.0, None, prioritized=False)
         batch = make_batch(agent.actor, batch_size=16)
         step(batch)
 

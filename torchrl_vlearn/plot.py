@@ -68,7 +68,7 @@ __all__ = [
     "train_minutes",
 ]
 
-# The recipes' ``time/`` phases that are training (``recipes/common.py``'s training loop);
+# The recipes' ``time/`` phases that are training (``recipes/common/loop.py``);
 # ``eval`` and ``checkpoint`` are not.
 TRAIN_PHASES = ("collect", "extend", "sample", "critic_update", "update")
 

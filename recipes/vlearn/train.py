@@ -1,6 +1,6 @@
 """Vlearn: a state-value critic, importance weights and a TRPL trust region.
 
-``torchrl_vlearn.objectives.VLearnLoss`` in the shared harness (``recipes/common.py``).
+``torchrl_vlearn.objectives.VLearnLoss`` in the shared harness (``recipes/common/``).
 ``loss.critic_loss=vtrace`` (1-step V-trace) and ``loss.critic_loss=none`` (no importance
 sampling) are the paper's baselines / ablations with everything else identical.
 

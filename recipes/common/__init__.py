@@ -1,0 +1,69 @@
+"""The training harness both recipes share.
+
+``recipes/vlearn/train.py`` and ``recipes/sac/train.py`` differ only in the loss module and
+its optimisers; everything else lives here once, one module per concept:
+
+- ``envs``: dm_control, Gymnasium MuJoCo and MyoSuite behind one ``env`` config;
+- ``networks``: the actor and the critic;
+- ``data``: TorchRL's ``Collector`` and the replay buffer;
+- ``loggers``: csv, W&B or TensorBoard through ``torchrl.record.loggers``;
+- ``evaluation``: deterministic evaluation episodes;
+- ``checkpoints``: atomic checkpoints, resumed with ``resume=<path>``;
+- ``loop``: the training loop itself, which reads
+
+      collect -> extend -> update -> log -> evaluate -> checkpoint
+
+  with each block timed under ``timeit``.
+
+Units: every data counter in the config (``total_frames``, ``frames_per_batch``,
+``init_random_frames``, ``eval.every_frames``, ``checkpoint.every_frames``) counts *frames*,
+i.e. simulator steps (SPEC §7). A policy step is ``env.action_repeat`` frames; one replay
+transition is one policy step, and ``optim.utd_ratio`` is gradient steps per policy step.
+"""
+
+import ctypes.util
+import os
+
+# dm_control picks an OpenGL backend on import and warns through glfw when there is no
+# display. We never render, so headless machines get EGL when it exists, else no renderer.
+# Set here, before any submodule can import dm_control.
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "disable"
+
+from recipes.common.checkpoints import (
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)  # noqa: E402
+from recipes.common.data import (  # noqa: E402
+    load_replay_buffer_state,
+    make_collector,
+    make_replay_buffer,
+    replay_buffer_state,
+)
+from recipes.common.envs import fill_warmup_log_prob, make_environment  # noqa: E402
+from recipes.common.evaluation import evaluate, evaluate_with_values  # noqa: E402
+from recipes.common.loggers import make_logger  # noqa: E402
+from recipes.common.loop import Agent, OptimizerGroup, train  # noqa: E402
+from recipes.common.networks import make_actor, make_critic, require_bool  # noqa: E402
+
+__all__ = [
+    "Agent",
+    "CheckpointError",
+    "OptimizerGroup",
+    "evaluate",
+    "evaluate_with_values",
+    "fill_warmup_log_prob",
+    "load_checkpoint",
+    "load_replay_buffer_state",
+    "make_actor",
+    "make_collector",
+    "make_critic",
+    "make_environment",
+    "make_logger",
+    "make_replay_buffer",
+    "replay_buffer_state",
+    "require_bool",
+    "save_checkpoint",
+    "train",
+]

@@ -1,0 +1,113 @@
+"""TorchRL's collector and the replay buffer, with the buffer's checkpoint state."""
+
+from __future__ import annotations
+
+
+import torch
+from omegaconf import DictConfig
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import (
+    LazyTensorStorage,
+    TensorDictPrioritizedReplayBuffer,
+    TensorDictReplayBuffer,
+)
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from recipes.common.checkpoints import CheckpointError
+from recipes.common.envs import make_environment
+
+
+def make_collector(cfg: DictConfig, policy, *, total_steps: int, random_steps: int):
+    """TorchRL ``Collector`` (or ``MultiSyncCollector``) over ``cfg.env``; counts in policy steps.
+
+    ``collector.num_workers > 1`` runs that many processes, each with
+    ``collector.num_envs`` environments, and splits the warm-up between them (each
+    worker counts its own random frames).
+    """
+    c = cfg.collector
+    steps_per_batch = c.frames_per_batch // cfg.env.action_repeat
+    kwargs = dict(
+        frames_per_batch=steps_per_batch,
+        total_frames=total_steps,
+        device=cfg.collector.device or None,
+    )
+
+    def env_fn():
+        return make_environment(cfg.env, num_envs=c.num_envs, parallel=c.parallel_envs)
+
+    if c.num_workers > 1:
+        collector = MultiSyncCollector(
+            [env_fn] * c.num_workers,
+            policy,
+            init_random_frames=random_steps // c.num_workers,
+            # Workers act with a private copy, refreshed by update_policy_weights_()
+            # after each round of updates, never with half-written weights.
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **kwargs,
+        )
+    else:
+        collector = Collector(
+            env_fn(),
+            policy,
+            init_random_frames=random_steps,
+            auto_register_policy_transforms=False,  # the actor needs no env transform
+            **kwargs,
+        )
+    return collector
+
+
+def make_replay_buffer(rb_cfg: DictConfig, *, batch_size: int, device: str):
+    """``TensorDictReplayBuffer`` or, with ``prioritized: true``, its prioritized sibling.
+
+    Storage is a ``LazyTensorStorage`` of ``size`` transitions on ``rb_cfg.device``
+    (defaults to the training device). No prefetch thread: sampling stays on the main
+    thread so that seeded runs are reproducible.
+    """
+    storage = LazyTensorStorage(rb_cfg.size, device=rb_cfg.device or device)
+    if rb_cfg.prioritized:
+        return TensorDictPrioritizedReplayBuffer(
+            alpha=rb_cfg.alpha,
+            beta=rb_cfg.beta,
+            storage=storage,
+            batch_size=batch_size,
+            priority_key="td_error",
+        )
+    return TensorDictReplayBuffer(storage=storage, batch_size=batch_size)
+
+
+def replay_buffer_state(replay_buffer) -> dict:
+    """The buffer's ``state_dict`` with only its filled rows of storage.
+
+    A ``LazyTensorStorage``'s own state is its whole preallocated capacity (a 1M-transition
+    buffer for dog-stand is gigabytes after a thousand transitions); the rows beyond its
+    length hold nothing a resume needs. Sampler (PER priorities), writer cursor and counters
+    are kept as they are, so :func:`load_replay_buffer_state` restores the buffer exactly.
+    """
+    state = replay_buffer.state_dict()
+    filled = len(replay_buffer.storage)
+    rows = replay_buffer.storage[:filled].clone() if filled else None
+    state["_storage"] = {"filled_rows": rows}
+    return state
+
+
+def load_replay_buffer_state(replay_buffer, state: dict) -> None:
+    """Inverse of :func:`replay_buffer_state`, into a freshly built buffer."""
+    if "filled_rows" not in state["_storage"]:
+        # A whole-capacity state_dict, as checkpoints before the filled rows held.
+        replay_buffer.load_state_dict(state)
+        return
+    rows = state["_storage"]["filled_rows"]
+    if rows is not None:
+        capacity = replay_buffer.storage.max_size
+        if rows.shape[0] > capacity:
+            raise CheckpointError(
+                f"the checkpoint's replay buffer holds {rows.shape[0]} transitions, more "
+                f"than this run's replay_buffer.size={capacity}; resume with "
+                f"replay_buffer.size>={rows.shape[0]}."
+            )
+        replay_buffer.storage.set(torch.arange(rows.shape[0]), rows)
+    # The rest (writer cursor, sampler trees, counters) through TorchRL's own loader, with
+    # the storage's state as it now is.
+    replay_buffer.load_state_dict(
+        {**state, "_storage": replay_buffer.storage.state_dict()}
+    )
