@@ -5,7 +5,7 @@ its optimisers; everything else lives here once, one module per concept:
 
 - ``envs``: dm_control, Gymnasium MuJoCo and MyoSuite behind one ``env`` config;
 - ``networks``: the actor and the critic;
-- ``data``: TorchRL's ``Collector`` and the replay buffer;
+- ``data``: TorchRL's ``Collector``, the replay buffer, warm-up log-probs;
 - ``loggers``: csv, W&B or TensorBoard through ``torchrl.record.loggers``;
 - ``evaluation``: deterministic evaluation episodes;
 - ``checkpoints``: atomic checkpoints, resumed with ``resume=<path>``;
@@ -36,12 +36,13 @@ from recipes.common.checkpoints import (
     save_checkpoint,
 )  # noqa: E402
 from recipes.common.data import (  # noqa: E402
+    fill_warmup_log_prob,
     load_replay_buffer_state,
     make_collector,
     make_replay_buffer,
     replay_buffer_state,
 )
-from recipes.common.envs import fill_warmup_log_prob, make_environment  # noqa: E402
+from recipes.common.envs import make_environment  # noqa: E402
 from recipes.common.evaluation import evaluate, evaluate_with_values  # noqa: E402
 from recipes.common.loggers import make_logger  # noqa: E402
 from recipes.common.loop import Agent, OptimizerGroup, train  # noqa: E402

@@ -1,10 +1,12 @@
-"""TorchRL's collector and the replay buffer, with the buffer's checkpoint state."""
+"""TorchRL's collector and the replay buffer (with its checkpoint state), and the behaviour
+log-prob of random warm-up transitions before they are stored."""
 
 from __future__ import annotations
 
 
 import torch
 from omegaconf import DictConfig
+from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import (
     LazyTensorStorage,
@@ -111,3 +113,17 @@ def load_replay_buffer_state(replay_buffer, state: dict) -> None:
     replay_buffer.load_state_dict(
         {**state, "_storage": replay_buffer.storage.state_dict()}
     )
+
+
+def fill_warmup_log_prob(
+    batch: TensorDictBase, log_density: float, key: str = "action_log_prob"
+) -> TensorDictBase:
+    """Overwrite the behaviour log-prob of random warm-up transitions, in place.
+
+    A collector's ``init_random_frames`` leaves policy outputs zero-filled (SPEC §6), but
+    the IS weights need the true behaviour density: uniform on the action box, measured
+    in the action space the actor's ``log_prob`` uses (the squashed space of
+    ``TanhNormal``).
+    """
+    batch.set(key, torch.full_like(batch.get(key), log_density))
+    return batch

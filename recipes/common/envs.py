@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 
-import torch
 from omegaconf import DictConfig
-from tensordict import TensorDictBase
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -127,17 +125,3 @@ def make_environment(
     creator = EnvCreator(lambda: _make_single_env(env_cfg, device))
     batched = ParallelEnv if parallel else SerialEnv
     return batched(num_envs, creator)
-
-
-def fill_warmup_log_prob(
-    batch: TensorDictBase, log_density: float, key: str = "action_log_prob"
-) -> TensorDictBase:
-    """Overwrite the behaviour log-prob of random warm-up transitions, in place.
-
-    A collector's ``init_random_frames`` leaves policy outputs zero-filled (SPEC §6), but
-    the IS weights need the true behaviour density: uniform on the action box, measured
-    in the action space the actor's ``log_prob`` uses (the squashed space of
-    ``TanhNormal``).
-    """
-    batch.set(key, torch.full_like(batch.get(key), log_density))
-    return batch

@@ -42,12 +42,13 @@ from recipes.common.checkpoints import (
     set_rng_state,
 )
 from recipes.common.data import (
+    fill_warmup_log_prob,
     load_replay_buffer_state,
     make_collector,
     make_replay_buffer,
     replay_buffer_state,
 )
-from recipes.common.envs import fill_warmup_log_prob, make_environment
+from recipes.common.envs import make_environment
 from recipes.common.evaluation import evaluate, evaluate_with_values
 from recipes.common.loggers import make_logger
 from recipes.common.networks import require_bool
