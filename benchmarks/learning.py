@@ -127,14 +127,19 @@ def archived_path(run_dir: Path, archive: Path) -> Path:
 
 def archive_run(run_dir: Path, archive: Path) -> Path:
     """Copy what the plot and diagnostics commands read (``config.yaml``, ``eval.csv``,
-    ``scalars/``) to :func:`archived_path`: a few hundred kB that can be committed,
-    where the run directory itself (checkpoints with the replay buffer, videos) cannot."""
+    ``scalars/``) and what the run was made with (``versions.yaml``, absent in runs made
+    before it was written) to :func:`archived_path`: a few hundred kB that can be
+    committed, where the run directory itself (checkpoints with the replay buffer,
+    videos) cannot."""
     target = archived_path(run_dir, archive)
     if target.exists():
         shutil.rmtree(target)
     target.mkdir(parents=True)
     for name in ("config.yaml", "eval.csv"):
         shutil.copy2(run_dir / name, target / name)
+    for name in ("versions.yaml", "versions_resume.yaml"):
+        if (run_dir / name).exists():
+            shutil.copy2(run_dir / name, target / name)
     shutil.copytree(run_dir / "scalars", target / "scalars")
     return target
 

@@ -26,7 +26,7 @@ from torchrl_vlearn.modules import ResidualBlock
 import yaml
 from hydra import compose, initialize_config_dir
 from recipes import common
-from recipes.common import loop, networks
+from recipes.common import loop, networks, provenance
 from recipes.common import CheckpointError
 from recipes.sac import train as sac_train
 from recipes.vlearn import train as vlearn_train
@@ -395,6 +395,22 @@ class TestLogging:
             la = read_scalar(Path(a["run_dir"]), f"train/{key}")
             lb = read_scalar(Path(b["run_dir"]), f"train/{key}")
             assert la == lb and len(la) == 5, key
+
+    def test_run_directory_records_package_versions_and_commit(self, tmp_path):
+        """A seed reproduces only on the same software, so each run says what it ran on."""
+        summary = vlearn_train.main(
+            make_cfg("vlearn", tmp_path, "collector.total_frames=600")
+        )
+        record = yaml.safe_load((Path(summary["run_dir"]) / "versions.yaml").read_text())
+        assert record["packages"]["torch"] == torch.__version__.split("+")[0]
+        assert set(record["packages"]) == set(provenance.PACKAGES)
+        assert record["python"] == ".".join(map(str, sys.version_info[:3]))
+        if (ROOT / ".git").exists():
+            head = subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True
+            ).stdout.strip()
+            assert record["git_commit"] == head
+            assert isinstance(record["git_dirty"], bool)
 
 
 class TestConfig:

@@ -9,6 +9,7 @@ its optimisers; everything else lives here once, one module per concept:
 - ``loggers``: csv, W&B or TensorBoard through ``torchrl.record.loggers``;
 - ``evaluation``: deterministic evaluation episodes;
 - ``checkpoints``: atomic checkpoints, resumed with ``resume=<path>``;
+- ``provenance``: package versions and git commit, ``versions.yaml`` in each run directory;
 - ``loop``: the training loop itself, which reads
 
       collect -> extend -> update -> log -> evaluate -> checkpoint

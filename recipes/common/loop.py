@@ -52,6 +52,7 @@ from recipes.common.envs import make_environment
 from recipes.common.evaluation import evaluate, evaluate_with_values
 from recipes.common.loggers import make_logger
 from recipes.common.networks import require_bool
+from recipes.common.provenance import write_provenance
 
 
 @dataclass
@@ -373,6 +374,9 @@ def _train(
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(
         cfg, run_dir / ("config.yaml" if not resume_state else "config_resume.yaml")
+    )
+    write_provenance(
+        run_dir / ("versions.yaml" if not resume_state else "versions_resume.yaml")
     )
 
     ar = cfg.env.action_repeat
