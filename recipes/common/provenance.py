@@ -56,15 +56,19 @@ def _git(*args: str) -> str | None:
 
 
 def provenance() -> dict:
-    """Versions (``None``: not installed), interpreter, platform, threads and git commit
-    (``None`` outside a git checkout; ``dirty`` when tracked files have local changes)."""
+    """Versions (``None``: not installed), interpreter, platform, threads, the GPU if any,
+    and the git commit (``None`` outside a git checkout; ``git_dirty`` when tracked files
+    have local changes)."""
     status = _git("status", "--porcelain", "--untracked-files=no")
     return {
         "packages": {name: _version(name) for name in PACKAGES},
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "torch_threads": torch.get_num_threads(),
-        "cuda": torch.version.cuda,
+        "torch_cuda_build": torch.version.cuda,  # what torch was built for, not what ran
+        "cuda_device": (
+            torch.cuda.get_device_name() if torch.cuda.is_available() else None
+        ),
         "git_commit": _git("rev-parse", "HEAD"),
         "git_dirty": None if status is None else bool(status),
     }
