@@ -263,6 +263,10 @@ class TestCheckpoint:
         frames = [step for step, _ in read_scalar(run_dir, "train/frames")]
         resumed = list(range(saved + 200, 4001, 200))
         assert frames[-len(resumed) :] == resumed
+        # the first part's records stay; the resumed part adds its own
+        for record in ("config", "versions"):
+            assert (run_dir / f"{record}.yaml").exists()
+            assert (run_dir / f"{record}_resume.yaml").exists()
 
     @staticmethod
     def buffer(rb_cfg, obs=None):

@@ -372,12 +372,10 @@ def _train(
 
     run_dir = _resolve_run_dir(cfg, algorithm, resume_state)
     run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(
-        cfg, run_dir / ("config.yaml" if not resume_state else "config_resume.yaml")
-    )
-    write_provenance(
-        run_dir / ("versions.yaml" if not resume_state else "versions_resume.yaml")
-    )
+    # A resumed run keeps the first part's records and adds its own beside them.
+    suffix = "_resume" if resume_state else ""
+    OmegaConf.save(cfg, run_dir / f"config{suffix}.yaml")
+    write_provenance(run_dir / f"versions{suffix}.yaml")
 
     ar = cfg.env.action_repeat
     eval_env = make_environment(cfg.env)

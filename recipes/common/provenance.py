@@ -74,8 +74,6 @@ def provenance() -> dict:
     }
 
 
-def write_provenance(path: Path) -> dict:
-    """Write :func:`provenance` to ``path`` as YAML and return it."""
-    record = provenance()
-    path.write_text(yaml.safe_dump(record, sort_keys=False))
-    return record
+def write_provenance(path: Path) -> None:
+    """Write :func:`provenance` to ``path`` as YAML."""
+    path.write_text(yaml.safe_dump(provenance(), sort_keys=False))
