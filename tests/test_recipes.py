@@ -707,6 +707,27 @@ class TestOldPolicyUpdater:
             torch.testing.assert_close(a.data, b)
 
 
+class TestUpdatesPerStep:
+    def test_utd_ratio_sets_the_gradient_steps_per_policy_step(self, tmp_path):
+        cfg = make_cfg("vlearn", tmp_path, "optim.utd_ratio=2")
+        summary = vlearn_train.main(cfg)
+        # TINY: 50 policy steps per 200-frame batch; batches 2-4 (from 400 frames) update
+        assert summary["updates"] == 2 * 50 * 3
+        ckpt = torch.load(
+            tmp_path / "vlearn" / "checkpoints" / "last.pt", weights_only=False
+        )
+        for group in ("actor", "critic"):
+            state = ckpt["optimizers"][group]["state"].values()
+            assert {float(s["step"]) for s in state} == {summary["updates"]}
+
+    @pytest.mark.parametrize("value", ["0", "0.01", "1.01"])
+    def test_utd_ratio_must_give_whole_steps_per_batch(self, tmp_path, value):
+        # 0, 0.5 and 50.5 steps per 50-step batch: none is a whole number >= 1
+        cfg = make_cfg("vlearn", tmp_path, f"optim.utd_ratio={value}")
+        with pytest.raises(ValueError, match=r"optim.utd_ratio=.*multiple of 1/50"):
+            vlearn_train.main(cfg)
+
+
 class TestCriticUpdates:
     def test_critic_steps_critic_updates_times_per_actor_step(self, tmp_path):
         cfg = make_cfg("vlearn", tmp_path, "optim.critic_updates=3")

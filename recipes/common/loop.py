@@ -100,6 +100,23 @@ def _check_counts(cfg: DictConfig) -> None:
             f"collector.frames_per_batch={c.frames_per_batch}: the collector decides "
             "random vs policy actions per batch."
         )
+    _updates_per_batch(cfg)
+
+
+def _updates_per_batch(cfg: DictConfig) -> int:
+    """Gradient steps per collector batch: ``optim.utd_ratio`` x its policy steps."""
+    steps = cfg.collector.frames_per_batch // cfg.env.action_repeat
+    updates = cfg.optim.utd_ratio * steps
+    whole = round(updates)
+    # A fraction would be dropped without a word (and 0 means no learning at all).
+    if whole < 1 or abs(updates - whole) > 1e-6:
+        raise ValueError(
+            f"optim.utd_ratio={cfg.optim.utd_ratio} gives {updates:g} gradient steps per "
+            f"collector batch of {steps} policy steps (collector.frames_per_batch="
+            f"{cfg.collector.frames_per_batch} / env.action_repeat={cfg.env.action_repeat}); "
+            f"it must be a whole number >= 1: use a multiple of 1/{steps}."
+        )
+    return whole
 
 
 def _run_dir(cfg: DictConfig, algorithm: str) -> Path:
@@ -498,7 +515,7 @@ def _train(
         update = torch.compile(update, mode=cfg.compile.mode)
         if critic_update is not None:
             critic_update = torch.compile(critic_update, mode=cfg.compile.mode)
-    updates_per_batch = int(cfg.optim.utd_ratio * cfg.collector.frames_per_batch // ar)
+    updates_per_batch = _updates_per_batch(cfg)
 
     def sample_batch() -> TensorDictBase:
         with timeit("sample"):
