@@ -100,7 +100,6 @@ def _check_counts(cfg: DictConfig) -> None:
             f"collector.frames_per_batch={c.frames_per_batch}: the collector decides "
             "random vs policy actions per batch."
         )
-    _updates_per_batch(cfg)
 
 
 def _updates_per_batch(cfg: DictConfig) -> int:
@@ -375,6 +374,7 @@ def _train(
     cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]
 ) -> dict:
     _check_counts(cfg)
+    updates_per_batch = _updates_per_batch(cfg)  # checked before anything is built
     _check_critic_updates(cfg)
     algorithm = cfg.algorithm
     resume_state = (
@@ -515,7 +515,6 @@ def _train(
         update = torch.compile(update, mode=cfg.compile.mode)
         if critic_update is not None:
             critic_update = torch.compile(critic_update, mode=cfg.compile.mode)
-    updates_per_batch = _updates_per_batch(cfg)
 
     def sample_batch() -> TensorDictBase:
         with timeit("sample"):
