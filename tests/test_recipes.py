@@ -102,8 +102,9 @@ class TestSmoke:
             ("vlearn", []),
             ("vlearn", ["loss.critic_loss=vtrace"]),
             ("sac", []),
+            ("sac", ["loss.actor_gradient=score_function"]),
         ],
-        ids=["vlearn", "vtrace", "sac"],
+        ids=["vlearn", "vtrace", "sac", "sac-score-function"],
     )
     @pytest.mark.parametrize("prioritized", [False, True], ids=["uniform", "per"])
     def test_recipe_smoke_run_learns_and_logs(

@@ -65,6 +65,8 @@ loss:
   alpha_init: 1.0          # initial temperature
   fixed_alpha: false       # true: keep alpha = alpha_init
   target_entropy: auto     # "auto": -action_dim
+  actor_gradient: reparameterized  # reparameterized (SAC) | score_function (likelihood ratio, a control for Vlearn's estimator)
+  actor_samples: 4         # score_function only: fresh actions per state (>= 2; leave-one-out baseline)
 
 eval:
   every_frames: 10000    # evaluate every this many frames, and at the end

@@ -18,11 +18,27 @@ from torch import optim
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from recipes.common import Agent, make_actor, make_critic, OptimizerGroup, train
+from recipes.sac.score_function import ScoreFunctionSACLoss
+
+ACTOR_GRADIENTS = ("reparameterized", "score_function")
 
 
 def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdate]:
-    """``SACLoss`` with twin Q targets, and its Polyak updater."""
-    loss = SACLoss(
+    """``SACLoss`` with twin Q targets, and its Polyak updater.
+
+    ``loss.actor_gradient=score_function`` swaps SAC's reparameterised actor gradient for a
+    likelihood-ratio estimate of the same objective (:class:`ScoreFunctionSACLoss`), a
+    control that separates Vlearn's gradient estimator from its V-critic.
+    """
+    kind = cfg.loss.actor_gradient
+    if kind not in ACTOR_GRADIENTS:
+        raise ValueError(
+            f"loss.actor_gradient={kind!r}: expected one of {ACTOR_GRADIENTS}."
+        )
+    extra = {}
+    if kind == "score_function":
+        extra = {"actor_samples": cfg.loss.actor_samples}
+    loss = (ScoreFunctionSACLoss if kind == "score_function" else SACLoss)(
         actor,
         qvalue,
         num_qvalue_nets=cfg.loss.num_qvalue_nets,
@@ -32,6 +48,7 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
         target_entropy=cfg.loss.target_entropy,
         delay_actor=False,
         delay_qvalue=True,
+        **extra,
     )
     loss.make_value_estimator(gamma=cfg.loss.gamma)
     return loss, SoftUpdate(loss, tau=cfg.optim.tau)
