@@ -93,3 +93,15 @@ def test_fewer_than_two_actions_per_state_is_refused_by_name(samples):
     actor, qvalue = _modules("tanh_normal")
     with pytest.raises(ValueError, match="loss.actor_samples"):
         ScoreFunctionSACLoss(actor, qvalue, actor_samples=samples)
+
+
+def test_recipe_refuses_an_unknown_actor_gradient_by_name(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from recipes.sac import train as sac_train
+
+    with initialize_config_dir(str(ROOT / "recipes" / "sac"), version_base="1.3"):
+        cfg = compose("config", overrides=["loss.actor_gradient=reinforce"])
+    actor, qvalue = _modules("tanh_normal")
+    with pytest.raises(ValueError, match="loss.actor_gradient='reinforce'"):
+        sac_train.make_loss_module(cfg, actor, qvalue)
