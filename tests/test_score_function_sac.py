@@ -68,17 +68,30 @@ def test_actor_gradient_matches_the_reparameterised_one_in_expectation(distribut
     assert relative_error < 0.05, relative_error
 
 
-def test_actor_gradient_includes_the_entropy_term():
-    # Without α log π in the scored value the estimate would follow Q alone: with α = 0.5
-    # the two gradients differ by far more than the test above allows.
+def test_actor_gradient_follows_the_entropy_term_not_q_alone():
+    # With α = 0.5 the estimate must be far from the gradient of E[Q] alone (α ≈ 0), by much
+    # more than the 5% it is allowed to be from the gradient of E[Q - α log π] above.
     draws = 100_000
     sf, sac = _losses("normal", actor_samples=draws)
-    torch.manual_seed(1)
-    with_entropy = _actor_gradient(sac, _states(draws))
     sac.log_alpha.data.fill_(-30.0)  # α ≈ 0: Q alone
     torch.manual_seed(1)
     q_only = _actor_gradient(sac, _states(draws))
-    assert (with_entropy - q_only).norm() / with_entropy.norm() > 0.2
+    torch.manual_seed(2)
+    estimate = _actor_gradient(sf, _states(1))
+    assert (estimate - q_only).norm() / q_only.norm() > 0.2
+
+
+def test_a_diverged_actor_is_refused_by_name():
+    # A mean head at +inf with a finite std: the draws are inf, and so is log π of them.
+    # (NaN parameters make torch's own sampler refuse a NaN std before this loss looks.)
+    sf, _ = _losses("normal", actor_samples=4)
+    linears = [m for m in sf.actor_network.modules() if isinstance(m, torch.nn.Linear)]
+    with sf.actor_network_params.to_module(sf.actor_network), torch.no_grad():
+        head = linears[-1]
+        head.weight.zero_()
+        head.bias[:ACT] = float("inf")  # loc; the scale half stays at its default
+    with pytest.raises(FloatingPointError, match="actor has diverged"):
+        sf.actor_loss(_states(5))
 
 
 def test_temperature_sees_the_mean_log_prob_of_the_drawn_actions():

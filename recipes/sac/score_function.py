@@ -84,9 +84,9 @@ class ScoreFunctionSACLoss(SACLoss):
             log_prob = dist.log_prob(actions)  # [K, *batch], carries the gradient
         if not torch.isfinite(log_prob).all():
             raise FloatingPointError(
-                "ScoreFunctionSACLoss: log π(a|s) of a sampled action is not finite "
-                "(a squashed action rounded onto the action bound); raise "
-                "network.scale_lb or use network.distribution=normal."
+                "ScoreFunctionSACLoss: log π(a|s) of a drawn action is not finite, so the "
+                "actor's loc or scale is: the actor has diverged (see "
+                "train/grad_norm_actor; lower optim.actor_lr or optim.max_grad_norm)."
             )
         obs = tensordict.select(*self.qvalue_network.in_keys, strict=False)
         obs = obs.exclude(self.tensor_keys.action).expand(k, *tensordict.batch_size)

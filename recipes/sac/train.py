@@ -12,6 +12,8 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
+from functools import partial
+
 import hydra
 from omegaconf import DictConfig
 from torch import optim
@@ -35,10 +37,10 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
         raise ValueError(
             f"loss.actor_gradient={kind!r}: expected one of {ACTOR_GRADIENTS}."
         )
-    extra = {}
+    loss_class = SACLoss
     if kind == "score_function":
-        extra = {"actor_samples": cfg.loss.actor_samples}
-    loss = (ScoreFunctionSACLoss if kind == "score_function" else SACLoss)(
+        loss_class = partial(ScoreFunctionSACLoss, actor_samples=cfg.loss.actor_samples)
+    loss = loss_class(
         actor,
         qvalue,
         num_qvalue_nets=cfg.loss.num_qvalue_nets,
@@ -48,7 +50,6 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
         target_entropy=cfg.loss.target_entropy,
         delay_actor=False,
         delay_qvalue=True,
-        **extra,
     )
     loss.make_value_estimator(gamma=cfg.loss.gamma)
     return loss, SoftUpdate(loss, tau=cfg.optim.tau)
