@@ -103,8 +103,12 @@ class TestSmoke:
             ("vlearn", ["loss.critic_loss=vtrace"]),
             ("sac", []),
             ("sac", ["loss.actor_gradient=score_function"]),
+            (
+                "sac",
+                ["loss.actor_gradient=score_function", "loss.actor_actions=replayed"],
+            ),
         ],
-        ids=["vlearn", "vtrace", "sac", "sac-score-function"],
+        ids=["vlearn", "vtrace", "sac", "sac-score-function", "sac-score-replayed"],
     )
     @pytest.mark.parametrize("prioritized", [False, True], ids=["uniform", "per"])
     def test_recipe_smoke_run_learns_and_logs(

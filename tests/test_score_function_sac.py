@@ -13,6 +13,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 
 from recipes.common import make_actor, make_critic
@@ -30,11 +31,13 @@ def _modules(distribution: str):
     return make_actor(net, OBS, spec).double(), make_critic(net, OBS, ACT).double()
 
 
-def _losses(distribution: str, actor_samples: int):
+def _losses(distribution: str, actor_samples: int, actor_actions: str = "fresh"):
     torch.manual_seed(0)
     actor, qvalue = _modules(distribution)
     common = dict(num_qvalue_nets=2, fixed_alpha=True, alpha_init=0.5)
-    sf = ScoreFunctionSACLoss(actor, qvalue, actor_samples=actor_samples, **common)
+    sf = ScoreFunctionSACLoss(
+        actor, qvalue, actor_samples=actor_samples, actor_actions=actor_actions, **common
+    )
     sac = SACLoss(actor, qvalue, **common)
     # The same actor and the same twin critics in both (each loss draws its own ensemble).
     sac.qvalue_network_params.data.copy_(sf.qvalue_network_params.data)
@@ -79,6 +82,55 @@ def test_actor_gradient_follows_the_entropy_term_not_q_alone():
     torch.manual_seed(2)
     estimate = _actor_gradient(sf, _states(1))
     assert (estimate - q_only).norm() / q_only.norm() > 0.2
+
+
+def _replayed(sf, states: TensorDict, log_ratio: float = 0.0) -> TensorDict:
+    # Actions the current policy draws, stored with log b = log π − log_ratio.
+    with (
+        torch.no_grad(),
+        set_exploration_type(ExplorationType.RANDOM),
+        sf.actor_network_params.to_module(sf.actor_network),
+    ):
+        batch = sf.actor_network(states.clone())
+    batch["action_log_prob"] = batch["action_log_prob"] - log_ratio
+    return batch
+
+
+@pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
+def test_replayed_actor_gradient_matches_the_reparameterised_one_on_policy(distribution):
+    # Replayed actions from the current policy (ρ = 1, at the truncation, where the
+    # gradient still flows): the importance-weighted estimate is then unbiased too.
+    draws = 100_000
+    sf, sac = _losses(distribution, actor_samples=4, actor_actions="replayed")
+    torch.manual_seed(1)
+    expected = _actor_gradient(sac, _states(draws))
+    torch.manual_seed(2)
+    estimate = _actor_gradient(sf, _replayed(sf, _states(draws)))
+    assert expected.norm() > 1e-3
+    relative_error = (estimate - expected).norm() / expected.norm()
+    assert relative_error < 0.05, relative_error
+
+
+def test_replayed_actions_the_policy_now_favours_past_the_truncation_give_no_gradient():
+    # π/b = e² > 1 = ε_ρ everywhere: every weight is truncated, as in Vlearn (SPEC §4).
+    sf, _ = _losses("tanh_normal", actor_samples=4, actor_actions="replayed")
+    gradient = _actor_gradient(sf, _replayed(sf, _states(64), log_ratio=2.0))
+    assert torch.count_nonzero(gradient) == 0
+    gradient = _actor_gradient(sf, _replayed(sf, _states(64), log_ratio=-2.0))
+    assert gradient.norm() > 0
+
+
+def test_replayed_actions_without_their_behaviour_log_prob_are_refused_by_name():
+    sf, _ = _losses("tanh_normal", actor_samples=4, actor_actions="replayed")
+    batch = _replayed(sf, _states(5)).exclude("action_log_prob")
+    with pytest.raises(KeyError, match="action_log_prob.*return_log_prob=True"):
+        sf.actor_loss(batch)
+
+
+def test_an_unknown_actor_actions_is_refused_by_name():
+    actor, qvalue = _modules("tanh_normal")
+    with pytest.raises(ValueError, match="actor_actions='stored'"):
+        ScoreFunctionSACLoss(actor, qvalue, actor_actions="stored")
 
 
 def test_a_diverged_actor_is_refused_by_name():

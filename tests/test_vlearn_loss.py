@@ -14,7 +14,11 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.modules.distributions import Delta
 from torchrl.objectives import SoftUpdate
 from torchrl_vlearn.objectives import VLearnLoss
-from torchrl_vlearn.objectives._targets import effective_sample_size, importance_weights
+from torchrl_vlearn.objectives._targets import (
+    clip_fraction,
+    effective_sample_size,
+    importance_weights,
+)
 
 from torchrl_vlearn.modules import TRPLProjection
 
@@ -800,3 +804,17 @@ class TestVLearnLossInputs:
             effective_sample_size(weights.detach()), torch.tensor(2.5**2 / (4 * 2.25))
         )
         assert effective_sample_size(torch.zeros(3)).item() == 0.0
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_importance_weights_at_the_cap_up_to_round_off_keep_their_gradient(self, dtype):
+        # A log-prob recomputed for a stored action differs from the stored one by
+        # round-off of either sign; on-policy, the gradient must flow for both signs.
+        eps = torch.finfo(dtype).eps
+        log_prob = torch.tensor([4 * eps, -4 * eps, 1e-2], dtype=dtype, requires_grad=True)
+        weights = importance_weights(log_prob, torch.zeros(3, dtype=dtype), clip=1.0)
+        assert (weights <= 1.0).all()
+        weights.sum().backward()
+        torch.testing.assert_close(
+            log_prob.grad, torch.tensor([1.0, 1.0, 0.0], dtype=dtype), rtol=1e-5, atol=0
+        )
+        assert clip_fraction(log_prob, torch.zeros(3, dtype=dtype), 1.0).item() == pytest.approx(1 / 3)

@@ -67,6 +67,7 @@ loss:
   target_entropy: auto     # "auto": -action_dim
   actor_gradient: reparameterized  # reparameterized (SAC) | score_function (likelihood ratio, a control for Vlearn's estimator)
   actor_samples: 4         # score_function only: fresh actions per state (>= 2; leave-one-out baseline)
+  actor_actions: fresh     # score_function only: fresh (the K drawn actions) | replayed (Vlearn's importance-weighted replayed action, the K drawn ones its baseline)
 
 eval:
   every_frames: 10000    # evaluate every this many frames, and at the end

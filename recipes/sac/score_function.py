@@ -16,6 +16,17 @@ with ``K`` fresh actions per state and, as the baseline ``b(s)``, the mean over 
 ``K − 1`` (leave-one-out: it does not depend on the action it multiplies, so the estimate
 stays unbiased). The actions are the current policy's own, so no importance weights are
 needed: the Q-critic can score any action, a V-critic only the replayed one.
+
+``actor_actions="replayed"`` takes the other half of Vlearn's restriction as well: the actor
+then sees only the *replayed* action ``a_b`` of each state, drawn by an older policy ``b``,
+weighted as Vlearn weights it (SPEC §4: ``ρ = min(π(a_b|s) / b(a_b|s), 1)``, no gradient
+where truncated), with the soft value of the ``K`` fresh actions as its baseline,
+
+    −ρ (Q(s, a_b) − α log π_θ(a_b|s) − mean_k [Q(s, a_k) − α log π_θ(a_k|s)]).
+
+This is Vlearn's actor with a Q-critic in place of the V-critic (and SAC's critic, target
+and temperature): if it learns as SAC does, what holds Vlearn back is how its V-critic is
+learned; if it falls to Vlearn's level, it is the one importance-weighted replayed action.
 """
 
 from __future__ import annotations
@@ -25,6 +36,10 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
+
+from torchrl_vlearn.objectives import importance_weights
+
+ACTOR_ACTIONS = ("fresh", "replayed")
 
 __all__ = ["ScoreFunctionSACLoss"]
 
@@ -36,6 +51,11 @@ class ScoreFunctionSACLoss(SACLoss):
         *args, **kwargs: as for :class:`torchrl.objectives.SACLoss`.
         actor_samples: ``K``, actions drawn per state (≥ 2: the baseline of each is the
             mean of the others).
+        actor_actions: ``"fresh"`` (the ``K`` drawn actions carry the gradient) or
+            ``"replayed"`` (the replayed action does, importance-weighted, and the ``K``
+            drawn actions are its baseline); ``"replayed"`` needs the behaviour policy's
+            ``action_log_prob`` in the batch.
+        ratio_clip: ``ε_ρ`` of the truncated importance weight, ``"replayed"`` only.
 
     ``loss_actor`` is the surrogate whose gradient is the estimate; its value is not SAC's
     actor loss. ``log_prob`` (for the temperature) is the mean over the ``K`` actions.
@@ -59,19 +79,37 @@ class ScoreFunctionSACLoss(SACLoss):
         ['loss_actor', 'loss_alpha', 'loss_qvalue']
     """
 
-    def __init__(self, *args, actor_samples: int = 4, **kwargs):
+    def __init__(
+        self,
+        *args,
+        actor_samples: int = 4,
+        actor_actions: str = "fresh",
+        ratio_clip: float = 1.0,
+        **kwargs,
+    ):
         if not isinstance(actor_samples, int) or actor_samples < 2:
             raise ValueError(
                 f"actor_samples={actor_samples!r}: the score-function actor needs at least "
                 "2 actions per state (each one's baseline is the mean of the others); "
                 "set loss.actor_samples to an integer >= 2."
             )
+        if actor_actions not in ACTOR_ACTIONS:
+            raise ValueError(
+                f"actor_actions={actor_actions!r}: expected one of {ACTOR_ACTIONS} "
+                "(loss.actor_actions)."
+            )
+        if not ratio_clip > 0:
+            raise ValueError(f"ratio_clip={ratio_clip!r}: expected a positive float.")
         super().__init__(*args, **kwargs)
         self.actor_samples = actor_samples
+        self.actor_actions = actor_actions
+        self.ratio_clip = float(ratio_clip)
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
         weights = self._maybe_get_priority_weight(tensordict)
-        k = self.actor_samples
+        k, replayed = self.actor_samples, self.actor_actions == "replayed"
+        if replayed:
+            behaviour = self._behaviour_log_prob(tensordict)
         with (
             set_exploration_type(ExplorationType.RANDOM),
             self.actor_network_params.to_module(
@@ -81,24 +119,60 @@ class ScoreFunctionSACLoss(SACLoss):
             dist = self.actor_network.get_dist(tensordict)
             with torch.no_grad():
                 actions = dist.sample((k,))  # [K, *batch, act]
-            log_prob = dist.log_prob(actions)  # [K, *batch], carries the gradient
+            with torch.set_grad_enabled(not replayed):
+                log_prob = dist.log_prob(actions)  # [K, *batch]
+            if replayed:
+                replayed_log_prob = dist.log_prob(tensordict.get(self.tensor_keys.action))
+                self._check_finite(replayed_log_prob, "the replayed action")
+        self._check_finite(log_prob, "a drawn action")
+        with torch.no_grad():
+            soft_q = self._soft_q(tensordict, actions, log_prob)
+        if replayed:
+            with torch.no_grad():
+                action = tensordict.get(self.tensor_keys.action).unsqueeze(0)
+                soft_q_replayed = self._soft_q(
+                    tensordict, action, replayed_log_prob.unsqueeze(0)
+                )[0]
+                advantage = soft_q_replayed - soft_q.mean(0)
+            ratio = importance_weights(replayed_log_prob, behaviour, self.ratio_clip)
+            surrogate = -ratio * advantage
+        else:
+            with torch.no_grad():
+                # Leave-one-out baseline: the mean of the other K − 1 samples' values.
+                baseline = (soft_q.sum(0, keepdim=True) - soft_q) / (k - 1)
+                advantage = soft_q - baseline
+            surrogate = -(advantage * log_prob).mean(0)
+        loss_actor = self._reduce_loss(surrogate, tensordict=tensordict, weights=weights)
+        return loss_actor, {"log_prob": log_prob.detach().mean(0)}
+
+    def _soft_q(self, tensordict: TensorDictBase, actions: Tensor, log_prob: Tensor) -> Tensor:
+        """``min_i Q_i(s, a) − α log π(a|s)`` for ``[N, *batch]`` actions of each state."""
+        n = actions.shape[0]
+        obs = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        obs = obs.exclude(self.tensor_keys.action).expand(n, *tensordict.batch_size)
+        td_q = obs.reshape(-1).clone(False)
+        td_q.set(self.tensor_keys.action, actions.reshape(-1, actions.shape[-1]))
+        q = self._vmap_qnetworkN0(td_q, self._cached_detached_qvalue_params)
+        q = q.get(self.tensor_keys.state_action_value).min(0)[0]
+        return q.reshape(log_prob.shape) - self._alpha * log_prob.detach()
+
+    def _behaviour_log_prob(self, tensordict: TensorDictBase) -> Tensor:
+        key = self.tensor_keys.log_prob
+        behaviour = tensordict.get(key, None)
+        if behaviour is None:
+            raise KeyError(
+                f"ScoreFunctionSACLoss(actor_actions='replayed') needs the behaviour "
+                f"policy's log-probability of the replayed action at {key!r}: collect "
+                "with an actor built with return_log_prob=True (and fill the warm-up "
+                "frames' density, as recipes.common does)."
+            )
+        return behaviour
+
+    @staticmethod
+    def _check_finite(log_prob: Tensor, what: str) -> None:
         if not torch.isfinite(log_prob).all():
             raise FloatingPointError(
-                "ScoreFunctionSACLoss: log π(a|s) of a drawn action is not finite, so the "
+                f"ScoreFunctionSACLoss: log π(a|s) of {what} is not finite, so the "
                 "actor's loc or scale is: the actor has diverged (see "
                 "train/grad_norm_actor; lower optim.actor_lr or optim.max_grad_norm)."
             )
-        obs = tensordict.select(*self.qvalue_network.in_keys, strict=False)
-        obs = obs.exclude(self.tensor_keys.action).expand(k, *tensordict.batch_size)
-        td_q = obs.reshape(-1).clone(False)
-        td_q.set(self.tensor_keys.action, actions.reshape(-1, actions.shape[-1]))
-        with torch.no_grad():
-            q = self._vmap_qnetworkN0(td_q, self._cached_detached_qvalue_params)
-            q = q.get(self.tensor_keys.state_action_value).min(0)[0]
-            soft_q = q.reshape(log_prob.shape) - self._alpha * log_prob
-            # Leave-one-out baseline: the mean of the other K − 1 samples' values.
-            baseline = (soft_q.sum(0, keepdim=True) - soft_q) / (k - 1)
-            advantage = soft_q - baseline
-        surrogate = -(advantage * log_prob).mean(0)
-        loss_actor = self._reduce_loss(surrogate, tensordict=tensordict, weights=weights)
-        return loss_actor, {"log_prob": log_prob.detach().mean(0)}

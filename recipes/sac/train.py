@@ -30,7 +30,8 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
 
     ``loss.actor_gradient=score_function`` swaps SAC's reparameterised actor gradient for a
     likelihood-ratio estimate of the same objective (:class:`ScoreFunctionSACLoss`), a
-    control that separates Vlearn's gradient estimator from its V-critic.
+    control that separates Vlearn's gradient estimator from its V-critic;
+    ``loss.actor_actions=replayed`` gives it Vlearn's importance-weighted replayed action.
     """
     kind = cfg.loss.actor_gradient
     if kind not in ACTOR_GRADIENTS:
@@ -39,7 +40,11 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
         )
     loss_class = SACLoss
     if kind == "score_function":
-        loss_class = partial(ScoreFunctionSACLoss, actor_samples=cfg.loss.actor_samples)
+        loss_class = partial(
+            ScoreFunctionSACLoss,
+            actor_samples=cfg.loss.actor_samples,
+            actor_actions=cfg.loss.actor_actions,
+        )
     loss = loss_class(
         actor,
         qvalue,

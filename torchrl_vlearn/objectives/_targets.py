@@ -23,6 +23,16 @@ __all__ = [
 ]
 
 
+def _round_off(dtype: torch.dtype) -> float:
+    # log π recomputed for a stored action (through atanh for a tanh-squashed policy)
+    # differs from the log-prob stored at collection by round-off: ~1e-14 in float64,
+    # ~1e-6 in float32, of either sign. On-policy, an exact test then truncates about a
+    # sixth of the samples at random and biases the gradient (by 22% in the on-policy
+    # test of the score-function SAC control). sqrt(eps) is far above that round-off
+    # and far below any real policy change (a ratio of 1 + 3e-4 in float32).
+    return torch.finfo(dtype).eps ** 0.5
+
+
 def importance_weights(
     log_prob: Tensor, behaviour_log_prob: Tensor, clip: float
 ) -> Tensor:
@@ -32,8 +42,10 @@ def importance_weights(
     log-ratio of hundreds gives exactly ``clip`` instead of ``inf`` (and ``inf * 0``
     never reaches the backward pass). The value is ``min(exp(log_ratio), clip)``; the
     gradient is zero where the weight is truncated and flows where ``log_ratio <=
-    log(clip)``, the tie included: on-policy data with ``clip = 1`` has every ratio
-    exactly at the cap, and ``torch.clamp`` would zero the whole policy gradient there.
+    log(clip)``, the tie included: on-policy data with ``clip = 1`` has every ratio at
+    the cap, and ``torch.clamp`` would zero the whole policy gradient there. "At the cap"
+    allows for the round-off of a recomputed log-prob (``sqrt(eps)`` of the dtype in
+    the log-ratio): there the value is ``clip`` and the gradient ``clip · ∇ log π``.
 
     Args:
         log_prob (Tensor): :math:`\log\pi(a|s)` of the stored actions; may require grad.
@@ -45,12 +57,20 @@ def importance_weights(
     """
     log_ratio = log_prob - behaviour_log_prob
     log_clip = math.log(clip)
-    return torch.exp(torch.where(log_ratio <= log_clip, log_ratio, log_clip))
+    at_or_below = log_ratio <= log_clip + _round_off(log_ratio.dtype)
+    # Within round-off above the cap: the value is the cap, the gradient still flows.
+    capped = log_ratio - (log_ratio - log_clip).clamp_min(0.0).detach()
+    return torch.exp(torch.where(at_or_below, capped, log_clip))
 
 
 def clip_fraction(log_prob: Tensor, behaviour_log_prob: Tensor, clip: float) -> Tensor:
-    """Fraction of the samples whose importance weight is truncated at ``clip``."""
-    clipped = (log_prob - behaviour_log_prob) > math.log(clip)
+    """Fraction of the samples whose importance weight is truncated at ``clip``.
+
+    Truncated as :func:`importance_weights` truncates: above the cap by more than
+    round-off.
+    """
+    log_ratio = log_prob - behaviour_log_prob
+    clipped = log_ratio > math.log(clip) + _round_off(log_ratio.dtype)
     return clipped.to(log_prob.dtype).mean()
 
 
