@@ -127,6 +127,74 @@ def test_replayed_actions_without_their_behaviour_log_prob_are_refused_by_name()
         sf.actor_loss(batch)
 
 
+def _transitions(sf, n: int, terminated: bool, next_shift: float = 0.0) -> TensorDict:
+    # Replayed on-policy transitions whose reward is min_i Q_i(s, a): ended there, the
+    # one-step return is Q(s, a) itself.
+    batch = _replayed(sf, _states(n))
+    with torch.no_grad():
+        q = sf._vmap_qnetworkN0(
+            batch.select("observation", "action"), sf._cached_detached_qvalue_params
+        )
+        reward = q["state_action_value"].min(0)[0]
+    batch["next"] = TensorDict(
+        {
+            "observation": batch["observation"] + next_shift,
+            "reward": reward,
+            "terminated": torch.full((n, 1), terminated),
+            "done": torch.full((n, 1), terminated),
+        },
+        [n],
+    )
+    return batch
+
+
+def _td_loss(sf):
+    td = ScoreFunctionSACLoss(
+        sf.actor_network,
+        sf.qvalue_network,
+        actor_samples=4,
+        actor_actions="replayed",
+        actor_advantage="td",
+        num_qvalue_nets=2,
+        fixed_alpha=True,
+        alpha_init=0.5,
+    )
+    td.qvalue_network_params.data.copy_(sf.qvalue_network_params.data)
+    td.actor_network_params.data.copy_(sf.actor_network_params.data)
+    td.make_value_estimator(gamma=0.99)
+    return td
+
+
+def test_td_advantage_is_the_q_advantage_when_the_transition_ends_with_reward_q():
+    sf, _ = _losses("tanh_normal", actor_samples=4, actor_actions="replayed")
+    td = _td_loss(sf)
+    batch = _transitions(sf, 32, terminated=True)
+    torch.manual_seed(3)
+    expected = _actor_gradient(sf, batch)
+    torch.manual_seed(3)  # the same fresh actions at s (drawn before those at s')
+    torch.testing.assert_close(_actor_gradient(td, batch), expected)
+
+
+def test_td_advantage_bootstraps_from_the_next_state_unless_terminated():
+    sf, _ = _losses("tanh_normal", actor_samples=4, actor_actions="replayed")
+    td = _td_loss(sf)
+    gradients = {}
+    for terminated in (True, False):
+        for shift in (0.0, 1.0):
+            torch.manual_seed(3)
+            batch = _transitions(sf, 32, terminated, next_shift=shift)
+            torch.manual_seed(4)
+            gradients[terminated, shift] = _actor_gradient(td, batch)
+    torch.testing.assert_close(gradients[True, 0.0], gradients[True, 1.0])
+    assert (gradients[False, 0.0] - gradients[False, 1.0]).norm() > 1e-3
+
+
+def test_td_advantage_without_replayed_actions_is_refused_by_name():
+    actor, qvalue = _modules("tanh_normal")
+    with pytest.raises(ValueError, match="actor_actions='replayed'"):
+        ScoreFunctionSACLoss(actor, qvalue, actor_advantage="td")
+
+
 def test_an_unknown_actor_actions_is_refused_by_name():
     actor, qvalue = _modules("tanh_normal")
     with pytest.raises(ValueError, match="actor_actions='stored'"):
@@ -170,3 +238,20 @@ def test_recipe_refuses_an_unknown_actor_gradient_by_name(tmp_path):
     actor, qvalue = _modules("tanh_normal")
     with pytest.raises(ValueError, match="loss.actor_gradient='reinforce'"):
         sac_train.make_loss_module(cfg, actor, qvalue)
+
+
+def test_recipe_passes_the_replayed_td_actor_to_the_loss():
+    from hydra import compose, initialize_config_dir
+
+    from recipes.sac import train as sac_train
+
+    overrides = [
+        "loss.actor_gradient=score_function",
+        "loss.actor_actions=replayed",
+        "loss.actor_advantage=td",
+    ]
+    with initialize_config_dir(str(ROOT / "recipes" / "sac"), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    actor, qvalue = _modules("tanh_normal")
+    loss, _ = sac_train.make_loss_module(cfg, actor, qvalue)
+    assert (loss.actor_actions, loss.actor_advantage) == ("replayed", "td")

@@ -68,6 +68,7 @@ loss:
   actor_gradient: reparameterized  # reparameterized (SAC) | score_function (likelihood ratio, a control for Vlearn's estimator)
   actor_samples: 4         # score_function only: fresh actions per state (>= 2; leave-one-out baseline)
   actor_actions: fresh     # score_function only: fresh (the K drawn actions) | replayed (Vlearn's importance-weighted replayed action, the K drawn ones its baseline)
+  actor_advantage: q       # replayed only: q, Q(s,a) - V(s) | td, Vlearn's r + gamma V(s') - V(s); V from actor_samples fresh actions
 
 eval:
   every_frames: 10000    # evaluate every this many frames, and at the end

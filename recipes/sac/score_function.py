@@ -27,6 +27,11 @@ where truncated), with the soft value of the ``K`` fresh actions as its baseline
 This is Vlearn's actor with a Q-critic in place of the V-critic (and SAC's critic, target
 and temperature): if it learns as SAC does, what holds Vlearn back is how its V-critic is
 learned; if it falls to Vlearn's level, it is the one importance-weighted replayed action.
+
+``actor_advantage="td"`` (with ``"replayed"``) goes one step closer to Vlearn: the advantage
+is Vlearn's one-step temporal difference, ``r + γ(1 − terminated) V̂(s') − V̂(s)`` (less
+``α log π_θ(a_b|s)``), with ``V̂`` the soft value of ``K`` fresh actions scored by the
+Q-critic, instead of ``Q(s, a_b) − V̂(s)``.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from torchrl.objectives import SACLoss
 from torchrl_vlearn.objectives import importance_weights
 
 ACTOR_ACTIONS = ("fresh", "replayed")
+ACTOR_ADVANTAGES = ("q", "td")
 
 __all__ = ["ScoreFunctionSACLoss"]
 
@@ -55,6 +61,10 @@ class ScoreFunctionSACLoss(SACLoss):
             ``"replayed"`` (the replayed action does, importance-weighted, and the ``K``
             drawn actions are its baseline); ``"replayed"`` needs the behaviour policy's
             ``action_log_prob`` in the batch.
+        actor_advantage: ``"replayed"`` only: ``"q"``, ``Q(s, a_b) − V̂(s)``, or ``"td"``,
+            Vlearn's ``r + γ(1 − terminated) V̂(s') − V̂(s)``; the soft value
+            ``V̂`` is the mean over ``K`` fresh actions, and both subtract
+            ``α log π(a_b|s)``. ``"td"`` needs :meth:`make_value_estimator` (for ``γ``).
         ratio_clip: ``ε_ρ`` of the truncated importance weight, ``"replayed"`` only.
 
     ``loss_actor`` is the surrogate whose gradient is the estimate; its value is not SAC's
@@ -84,6 +94,7 @@ class ScoreFunctionSACLoss(SACLoss):
         *args,
         actor_samples: int = 4,
         actor_actions: str = "fresh",
+        actor_advantage: str = "q",
         ratio_clip: float = 1.0,
         **kwargs,
     ):
@@ -98,11 +109,22 @@ class ScoreFunctionSACLoss(SACLoss):
                 f"actor_actions={actor_actions!r}: expected one of {ACTOR_ACTIONS} "
                 "(loss.actor_actions)."
             )
+        if actor_advantage not in ACTOR_ADVANTAGES:
+            raise ValueError(
+                f"actor_advantage={actor_advantage!r}: expected one of "
+                f"{ACTOR_ADVANTAGES} (loss.actor_advantage)."
+            )
+        if actor_advantage == "td" and actor_actions != "replayed":
+            raise ValueError(
+                "actor_advantage='td' scores the replayed transition: it needs "
+                "actor_actions='replayed' (loss.actor_actions=replayed)."
+            )
         if not ratio_clip > 0:
             raise ValueError(f"ratio_clip={ratio_clip!r}: expected a positive float.")
         super().__init__(*args, **kwargs)
         self.actor_samples = actor_samples
         self.actor_actions = actor_actions
+        self.actor_advantage = actor_advantage
         self.ratio_clip = float(ratio_clip)
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
@@ -133,6 +155,10 @@ class ScoreFunctionSACLoss(SACLoss):
                 soft_q_replayed = self._soft_q(
                     tensordict, action, replayed_log_prob.unsqueeze(0)
                 )[0]
+                if self.actor_advantage == "td":
+                    # Q(s, a_b) as Vlearn sees it: the reward and the next state's value.
+                    q_replayed = self._one_step_return(tensordict)
+                    soft_q_replayed = q_replayed - self._alpha * replayed_log_prob.detach()
                 advantage = soft_q_replayed - soft_q.mean(0)
             ratio = importance_weights(replayed_log_prob, behaviour, self.ratio_clip)
             surrogate = -ratio * advantage
@@ -144,6 +170,24 @@ class ScoreFunctionSACLoss(SACLoss):
             surrogate = -(advantage * log_prob).mean(0)
         loss_actor = self._reduce_loss(surrogate, tensordict=tensordict, weights=weights)
         return loss_actor, {"log_prob": log_prob.detach().mean(0)}
+
+    def _one_step_return(self, tensordict: TensorDictBase) -> Tensor:
+        """``r + γ(1 − terminated) V̂(s')``, ``V̂`` the soft value of ``K`` fresh actions."""
+        keys, next_td = self.tensor_keys, tensordict.get("next")
+        with (
+            set_exploration_type(ExplorationType.RANDOM),
+            self.actor_network_params.to_module(
+                self.actor_network, preserve_module_state=False
+            ),
+        ):
+            dist = self.actor_network.get_dist(next_td)
+            actions = dist.sample((self.actor_samples,))
+            log_prob = dist.log_prob(actions)
+        self._check_finite(log_prob, "a drawn next action")
+        next_value = self._soft_q(next_td, actions, log_prob).mean(0)
+        reward = next_td.get(keys.reward).squeeze(-1)
+        not_terminated = ~next_td.get(keys.terminated).squeeze(-1)
+        return reward + self.value_estimator.gamma * not_terminated * next_value
 
     def _soft_q(self, tensordict: TensorDictBase, actions: Tensor, log_prob: Tensor) -> Tensor:
         """``min_i Q_i(s, a) − α log π(a|s)`` for ``[N, *batch]`` actions of each state."""

@@ -44,6 +44,7 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
             ScoreFunctionSACLoss,
             actor_samples=cfg.loss.actor_samples,
             actor_actions=cfg.loss.actor_actions,
+            actor_advantage=cfg.loss.actor_advantage,
         )
     loss = loss_class(
         actor,
