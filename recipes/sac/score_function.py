@@ -151,14 +151,16 @@ class ScoreFunctionSACLoss(SACLoss):
             soft_q = self._soft_q(tensordict, actions, log_prob)
         if replayed:
             with torch.no_grad():
-                action = tensordict.get(self.tensor_keys.action).unsqueeze(0)
-                soft_q_replayed = self._soft_q(
-                    tensordict, action, replayed_log_prob.unsqueeze(0)
-                )[0]
                 if self.actor_advantage == "td":
                     # Q(s, a_b) as Vlearn sees it: the reward and the next state's value.
-                    q_replayed = self._one_step_return(tensordict)
-                    soft_q_replayed = q_replayed - self._alpha * replayed_log_prob.detach()
+                    soft_q_replayed = self._one_step_return(tensordict) - (
+                        self._alpha * replayed_log_prob
+                    )
+                else:
+                    action = tensordict.get(self.tensor_keys.action).unsqueeze(0)
+                    soft_q_replayed = self._soft_q(
+                        tensordict, action, replayed_log_prob.unsqueeze(0)
+                    )[0]
                 advantage = soft_q_replayed - soft_q.mean(0)
             ratio = importance_weights(replayed_log_prob, behaviour, self.ratio_clip)
             surrogate = -ratio * advantage
