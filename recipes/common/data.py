@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import (
     LazyTensorStorage,
+    SliceSampler,
     TensorDictPrioritizedReplayBuffer,
     TensorDictReplayBuffer,
 )
@@ -63,9 +64,14 @@ def make_replay_buffer(rb_cfg: DictConfig, *, batch_size: int, device: str):
 
     Storage is a ``LazyTensorStorage`` of ``size`` transitions on ``rb_cfg.device``
     (defaults to the training device). No prefetch thread: sampling stays on the main
-    thread so that seeded runs are reproducible.
+    thread so that seeded runs are reproducible. With ``slice_len: T`` a batch is
+    ``batch_size / T`` trajectory slices of ``T`` consecutive steps, ``[slices, T]``
+    (what ``VLearnLoss(advantage_lambda > 0)`` needs).
     """
     storage = LazyTensorStorage(rb_cfg.size, device=rb_cfg.device or device)
+    slice_len = rb_cfg.get("slice_len")
+    if slice_len is not None:
+        return _make_slice_buffer(rb_cfg, storage, slice_len, batch_size)
     if rb_cfg.prioritized:
         return TensorDictPrioritizedReplayBuffer(
             alpha=rb_cfg.alpha,
@@ -75,6 +81,56 @@ def make_replay_buffer(rb_cfg: DictConfig, *, batch_size: int, device: str):
             priority_key="td_error",
         )
     return TensorDictReplayBuffer(storage=storage, batch_size=batch_size)
+
+
+def _make_slice_buffer(rb_cfg, storage, slice_len: int, batch_size: int):
+    if rb_cfg.prioritized:
+        raise ValueError(
+            "replay_buffer.slice_len with replay_buffer.prioritized=true is not "
+            "supported: the loss's per-sample priorities are not per slice. Set "
+            "replay_buffer.prioritized=false or replay_buffer.slice_len=null."
+        )
+    if slice_len < 1 or batch_size % slice_len:
+        raise ValueError(
+            f"replay_buffer.slice_len={slice_len} must be a positive divisor of "
+            f"optim.batch_size={batch_size} (a batch is batch_size / slice_len slices)."
+        )
+    # Steps are found by trajectory id and step count, not by storage order: with
+    # several environments a collector batch interleaves their trajectories, and
+    # consecutive batches continue them elsewhere in the storage.
+    sampler = SliceSampler(
+        slice_len=slice_len,
+        traj_key=("collector", "traj_ids"),
+        step_key="step_count",
+        fragmented=True,
+        strict_length=True,
+        output_layout="batch_time",
+    )
+    return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
+
+
+# Where the collector numbers its trajectories (slice samplers find them by it).
+TRAJ_IDS = ("collector", "traj_ids")
+
+
+def next_trajectory_id(replay_buffer) -> int:
+    """One past the largest trajectory id in the buffer; 0 when it holds none."""
+    filled = len(replay_buffer.storage)
+    ids = replay_buffer.storage[:filled].get(TRAJ_IDS, None) if filled else None
+    return 0 if ids is None else int(ids.max()) + 1
+
+
+def offset_trajectory_ids(batch: TensorDictBase, offset: int) -> TensorDictBase:
+    """``batch`` with its trajectory ids shifted by ``offset`` (a new tensor: the
+    collector's own stays as it was).
+
+    A resumed run's collector restarts its ids at 0 while the restored buffer still holds
+    the first run's: shifted past them, no two trajectories share an id.
+    """
+    ids = batch.get(TRAJ_IDS, None)
+    if offset and ids is not None:
+        batch.set(TRAJ_IDS, ids + offset)
+    return batch
 
 
 def replay_buffer_state(replay_buffer) -> dict:

@@ -46,6 +46,8 @@ from recipes.common.data import (
     load_replay_buffer_state,
     make_collector,
     make_replay_buffer,
+    next_trajectory_id,
+    offset_trajectory_ids,
     replay_buffer_state,
 )
 from recipes.common.envs import make_environment
@@ -437,6 +439,7 @@ def _train(
         wandb_id = resume_state.get("wandb_id")
     frames, updates = counters.frames, counters.updates
     next_eval, next_ckpt = counters.next_eval, counters.next_ckpt
+    traj_offset = next_trajectory_id(replay_buffer)
     random_return = counters.random_return
     logger = make_logger(cfg, run_dir, wandb_id=wandb_id)
 
@@ -558,6 +561,8 @@ def _train(
 
         # --- extend --------------------------------------------------------------
         with timeit("extend"):
+            # after a resume the new collector counts trajectories from 0 again
+            batch = offset_trajectory_ids(batch, traj_offset)
             replay_buffer.extend(batch)  # raw observations: normalised when read
             if obs_norm is not None:
                 obs_norm.update(batch["observation"])

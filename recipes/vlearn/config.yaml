@@ -34,6 +34,7 @@ replay_buffer:
   alpha: 0.7         # PER priority exponent
   beta: 0.5          # PER importance-weight exponent
   device: null       # storage device; null: the training device
+  slice_len: null    # null: independent transitions | T: batches of trajectory slices [batch_size / T, T] (SliceSampler)
 
 optim:
   batch_size: 256     # transitions per gradient step
@@ -69,6 +70,7 @@ loss:
   ratio_clip: 1.0              # importance-weight truncation eps_rho (SPEC §3)
   trust_region_coef: 1.0       # alpha_TR, weight of d(pi, sg(projected pi)) in the actor loss
   advantage_normalization: false  # standardise the advantage over the batch
+  advantage_lambda: 0.0        # actor's advantage: 0 one-step TD (SPEC §4) | (0, 1] off-policy GAE along replayed slices (needs replay_buffer.slice_len)
   entropy_coef: 0.0            # entropy bonus weight (off by default)
   old_policy_tau: 5.0e-3       # Polyak rate of the old policy pi_old (SPEC §2)
   old_policy_hard_copy_every: 0  # > 0: copy pi_old from the actor every this many updates instead

@@ -20,6 +20,7 @@ __all__ = [
     "clip_fraction",
     "effective_sample_size",
     "importance_weights",
+    "retrace_advantage",
 ]
 
 
@@ -87,6 +88,47 @@ def effective_sample_size(weights: Tensor) -> Tensor:
     return weights.sum().square() / (weights.numel() * squares).clamp_min(
         torch.finfo(weights.dtype).tiny
     )
+
+
+def retrace_advantage(
+    delta: Tensor, trace: Tensor, done: Tensor, gamma: float, lmbda: float
+) -> Tensor:
+    r"""Off-policy GAE: TD errors summed along replayed slices through truncated traces.
+
+    .. math::
+        \hat A_t = \delta_t + \gamma\lambda\,c_{t+1}(1 - d_t)\,\hat A_{t+1},
+        \qquad c_t = \min(1, \tilde\pi(a_t|s_t)/b(a_t|s_t)),
+
+    with :math:`\hat A` of the slice's last step its own :math:`\delta`. This is
+    GAE(:math:`\lambda`) with Retrace's traces (Munos et al., 2016): on-policy
+    (:math:`c \equiv 1`) it is GAE; at :math:`\lambda = 1` it is V-trace's
+    policy-gradient advantage :math:`r_t + \gamma v_{t+1} - V(s_t)` (Espeholt et al.,
+    2018, with :math:`\bar\rho = \bar c = 1`); at :math:`\lambda = 0` the one-step
+    :math:`\delta_t` that Vlearn uses. The trace of step :math:`t+1` discounts what
+    the later, off-policy actions contributed; the action at :math:`t` is the one the
+    actor's own weight corrects. (TorchRL's GAE takes a scalar :math:`\lambda`, and
+    its V-trace has no :math:`\lambda` and multiplies in the actor's weight, hence a
+    recursion of our own.)
+
+    Args:
+        delta (Tensor): :math:`\delta_t = r_t + \gamma(1 - \text{terminated}_t)
+            V(s_{t+1}) - V(s_t)`, shape ``[*batch, time]``.
+        trace (Tensor): :math:`c_t`, same shape, no gradient needed.
+        done (Tensor): :math:`d_t`, the trajectory ends after step :math:`t` (bool or
+            0/1), same shape.
+        gamma (float): the discount.
+        lmbda (float): :math:`\lambda \in [0, 1]`.
+
+    Returns:
+        :math:`\hat A`, with the shape of ``delta``.
+    """
+    continues = gamma * lmbda * (1.0 - done.to(delta.dtype))
+    # c_{t+1} (1 - d_t) gamma lambda: the weight of step t+1's advantage in step t's
+    carry = continues[..., :-1] * trace[..., 1:]
+    steps = [delta[..., -1]]
+    for t in range(delta.shape[-1] - 2, -1, -1):
+        steps.append(delta[..., t] + carry[..., t] * steps[-1])
+    return torch.stack(steps[::-1], dim=-1)
 
 
 # A critic target maps (y, min_i V̄_i(s), ρ̄) to the regression target of every ensemble

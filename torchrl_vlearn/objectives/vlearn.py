@@ -26,6 +26,7 @@ from torchrl_vlearn.objectives._targets import (
     clip_fraction,
     effective_sample_size,
     importance_weights,
+    retrace_advantage,
 )
 from torchrl_vlearn.modules import gaussian_entropy, gaussian_kl, trust_region_distance
 from torchrl_vlearn.modules.ensemble import stacked_forward
@@ -116,6 +117,15 @@ class VLearnLoss(LossModule):
         trust_region_coef (float, optional): :math:`\alpha_{TR}`. Defaults to ``1.0``.
         advantage_normalization (bool, optional): standardise :math:`\hat A` over the
             batch. Defaults to ``False``.
+        advantage_lambda (float, optional): :math:`\lambda` of the actor's advantage.
+            ``0`` is the paper's one-step :math:`\hat A = r + \gamma V(s') - V(s)`, on
+            batches of any shape. In :math:`(0, 1]` the advantage sums the TD errors of
+            the later steps of a replayed slice through truncated traces
+            :math:`\min(1, \tilde\pi/b)` (off-policy GAE,
+            :func:`~torchrl_vlearn.objectives.retrace_advantage`); the batch must then
+            be trajectory slices, ``[num_slices, time]`` with time last, as
+            ``SliceSampler(..., output_layout="batch_time")`` samples them. The critic
+            keeps its one-step target. Defaults to ``0.0``.
         ensemble_reduction (str, optional): how the critic ensemble's values combine in
             the targets and the advantage: ``"min"`` (SPEC §3, pessimistic) or
             ``"mean"``. With small rewards and :math:`\gamma` near 1, the min's downward
@@ -288,6 +298,7 @@ class VLearnLoss(LossModule):
         ratio_clip: float = 1.0,
         trust_region_coef: float = 1.0,
         advantage_normalization: bool = False,
+        advantage_lambda: float = 0.0,
         ensemble_reduction: str = "min",
         policy_gradient: str = "ratio",
         dual_clip: float = 3.0,
@@ -328,6 +339,11 @@ class VLearnLoss(LossModule):
                 f"dual_clip={dual_clip!r}: the negative-advantage truncation must be at "
                 f"least ratio_clip={ratio_clip!r} (equal gives the 'ratio' estimator)."
             )
+        if not 0.0 <= advantage_lambda <= 1.0:
+            raise ValueError(
+                f"advantage_lambda={advantage_lambda!r}: lambda must be in [0, 1] (0 is "
+                "the paper's one-step advantage)."
+            )
         super().__init__()
         self.convert_to_functional(
             actor_network, "actor_network", create_target_params=True
@@ -349,6 +365,7 @@ class VLearnLoss(LossModule):
         self.register_coeff_buffer("entropy_coef", float(entropy_coef))
         self._use_entropy = entropy_coef > 0
         self.advantage_normalization = advantage_normalization
+        self.advantage_lambda = float(advantage_lambda)
         self.ensemble_reduction = ensemble_reduction
         self._combine = _ENSEMBLE_REDUCTIONS[ensemble_reduction]
         self.policy_gradient = policy_gradient
@@ -634,24 +651,31 @@ class VLearnLoss(LossModule):
         r"""The importance-weighted policy gradient through the projection (SPEC §4).
 
         :math:`-\rho\hat A` per sample, reduced; the advantage comes from the online
-        critics without gradient, :math:`\rho` carries the gradient of
-        :math:`\log\tilde\pi(a|s)`.
+        critics without gradient (through later steps' traces if ``advantage_lambda >
+        0``), :math:`\rho` carries the gradient of :math:`\log\tilde\pi(a|s)`.
 
         Returns:
             The reduced loss and ``{"advantage"}`` (per sample, before normalisation).
         """
         policy = self.policy_params(tensordict) if policy is None else policy
         values = self.value_predictions(tensordict) if values is None else values
+        keys = self.tensor_keys
+        log_prob = policy.get(keys.proj_log_prob)
+        behaviour = tensordict.get(keys.behaviour_log_prob)
         with torch.no_grad():
             next_value = self._combine(values["next_value"])
             advantage = self._bootstrap(tensordict, next_value)
             advantage = advantage - self._combine(values["value"].detach())
+            if self.advantage_lambda > 0:
+                done = tensordict.get(("next", keys.done)).reshape(advantage.shape)
+                trace = importance_weights(log_prob.detach(), behaviour, 1.0)
+                gamma = self.value_estimator.gamma
+                advantage = retrace_advantage(
+                    advantage, trace, done, gamma, self.advantage_lambda
+                )
             used = advantage
             if self.advantage_normalization:
                 used = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
-        keys = self.tensor_keys
-        log_prob = policy.get(keys.proj_log_prob)
-        behaviour = tensordict.get(keys.behaviour_log_prob)
         ratio = importance_weights(log_prob, behaviour, self.ratio_clip)
         if self.policy_gradient == "truncated_score":
             # value rho_bar, gradient rho_bar * grad log pi~: truncated samples still pull
@@ -798,6 +822,8 @@ class VLearnLoss(LossModule):
                     "Store whole transitions (the collector's output, with its 'next' "
                     "entries)."
                 )
+        if self.advantage_lambda > 0:
+            self._check_slices(tensordict)
         if self.check_inputs and not torch.compiler.is_compiling():
             for key in (keys.behaviour_log_prob, ("next", keys.reward)):
                 if not bool(torch.isfinite(tensordict.get(key)).all()):
@@ -805,3 +831,32 @@ class VLearnLoss(LossModule):
                         f"The batch has non-finite values at {key!r}. Check the "
                         "collector (a zero-density behaviour action gives -inf)."
                     )
+
+    def _check_slices(self, tensordict: TensorDictBase) -> None:
+        """``advantage_lambda > 0``: the batch's last dimension must be time."""
+        if tensordict.batch_dims < 2:
+            raise ValueError(
+                f"advantage_lambda={self.advantage_lambda} sums TD errors along "
+                "replayed trajectory slices, so the batch must be [num_slices, time]; "
+                f"it has batch_size={list(tensordict.batch_size)}. Sample with "
+                "SliceSampler(slice_len=..., output_layout='batch_time') (the recipes: "
+                "replay_buffer.slice_len), or use advantage_lambda=0."
+            )
+        if not self.check_inputs or torch.compiler.is_compiling():
+            return
+        # Within a trajectory, step t's next state is step t+1's state: a flat batch
+        # reshaped to [slices, time], or slices across episode ends, would break this.
+        earlier, later = tensordict[..., :-1], tensordict[..., 1:]
+        done = earlier.get(("next", self.tensor_keys.done)).reshape(earlier.shape)
+        for key in self.value_network.in_keys:
+            nxt, now = earlier.get(("next", *_as_tuple(key))), later.get(key)
+            same = torch.isclose(nxt, now).flatten(earlier.batch_dims).all(-1)
+            if not bool((same | done).all()):
+                raise ValueError(
+                    f"advantage_lambda={self.advantage_lambda}: the batch is not "
+                    f"trajectory slices along its last dimension: ('next', {key!r}) at "
+                    f"step t differs from {key!r} at step t+1 where the episode goes "
+                    "on. Sample with SliceSampler(slice_len=..., "
+                    "output_layout='batch_time') from a buffer the collector fills in "
+                    "order (its traj_key is ('collector', 'traj_ids'))."
+                )
