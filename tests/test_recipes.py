@@ -23,6 +23,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl_vlearn.data import uniform_log_prob
 from torchrl_vlearn.modules import ResidualBlock
+from torchrl_vlearn.objectives import VLearnLoss
 import yaml
 from hydra import compose, initialize_config_dir
 from recipes import common
@@ -866,3 +867,60 @@ class TestTrustRegionBounds:
     def test_bounds_per_action_dim_must_be_a_boolean(self, tmp_path):
         with pytest.raises(ValueError, match="projection.bounds_per_action_dim=1"):
             make_vlearn_loss(tmp_path, "projection.bounds_per_action_dim=1")
+
+
+class TestTrajectorySlices:
+    SLICES = ("replay_buffer.slice_len=8", "loss.advantage_lambda=0.95")
+
+    def test_off_policy_gae_trains_on_slices_of_consecutive_steps(
+        self, tmp_path, monkeypatch
+    ):
+        shapes = []
+        forward = VLearnLoss.forward
+
+        def recording_forward(self, batch):
+            shapes.append(tuple(batch.batch_size))
+            return forward(self, batch)  # its own check: step t's s' is step t+1's s
+
+        monkeypatch.setattr(VLearnLoss, "forward", recording_forward)
+        cfg = make_cfg("vlearn", tmp_path, "collector.num_envs=2", *self.SLICES)
+        summary = common.train(cfg, vlearn_train.make_agent)
+        assert summary["updates"] == 150 and set(shapes) == {(4, 8)}
+        values = read_scalar(Path(summary["run_dir"]), "train/loss_actor")
+        assert len(values) == 3 and all(math.isfinite(v) for _, v in values)
+
+    def test_resumed_run_gives_its_trajectories_new_ids(self, tmp_path):
+        overrides = (*self.SLICES, "checkpoint.replay_buffer=true")
+        common.train(make_cfg("vlearn", tmp_path, *overrides), vlearn_train.make_agent)
+        ckpt = tmp_path / "vlearn" / "checkpoints" / "last.pt"
+        first = torch.load(ckpt, weights_only=False)["replay_buffer"]
+        first_ids = first["_storage"]["filled_rows"]["collector", "traj_ids"]
+        cfg = make_cfg(
+            "vlearn", tmp_path, *overrides, f"resume={ckpt}", "collector.total_frames=1200"
+        )
+        # the new collector counts from 0 again; the sampler refuses repeated ids
+        assert common.train(cfg, vlearn_train.make_agent)["frames"] == 1200
+        rows = torch.load(ckpt, weights_only=False)["replay_buffer"]["_storage"]
+        ids = rows["filled_rows"]["collector", "traj_ids"]
+        assert torch.equal(ids[: len(first_ids)], first_ids)
+        assert ids[len(first_ids) :].min() > first_ids.max()
+
+    def test_lambda_without_slices_names_the_missing_key(self, tmp_path):
+        with pytest.raises(ValueError, match="replay_buffer.slice_len"):
+            make_vlearn_loss(tmp_path, "loss.advantage_lambda=0.95")
+
+    @pytest.mark.parametrize(
+        "overrides, match",
+        [
+            (["replay_buffer.slice_len=5"], "divisor of optim.batch_size=8"),
+            (
+                ["replay_buffer.slice_len=4", "replay_buffer.prioritized=true"],
+                "prioritized=true is not supported",
+            ),
+        ],
+        ids=["not-a-divisor", "prioritized"],
+    )
+    def test_slice_buffer_refuses_what_it_cannot_sample(self, tmp_path, overrides, match):
+        rb_cfg = make_cfg("vlearn", tmp_path, *overrides).replay_buffer
+        with pytest.raises(ValueError, match=match):
+            common.make_replay_buffer(rb_cfg, batch_size=8, device="cpu")
