@@ -159,7 +159,7 @@ def make_loss_module(
     if lc.advantage_lambda > 0 and cfg.replay_buffer.get("slice_len") is None:
         raise ValueError(
             f"loss.advantage_lambda={lc.advantage_lambda} sums TD errors along "
-            "replayed trajectory slices: set replay_buffer.slice_len (e.g. 16, a "
+            "replayed trajectory slices: set replay_buffer.slice_len (e.g. 8, a "
             "divisor of optim.batch_size), or loss.advantage_lambda=0."
         )
     projection = None

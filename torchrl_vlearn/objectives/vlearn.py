@@ -857,6 +857,6 @@ class VLearnLoss(LossModule):
                     f"trajectory slices along its last dimension: ('next', {key!r}) at "
                     f"step t differs from {key!r} at step t+1 where the episode goes "
                     "on. Sample with SliceSampler(slice_len=..., "
-                    "output_layout='batch_time') from a buffer the collector fills in "
-                    "order (its traj_key is ('collector', 'traj_ids'))."
+                    "output_layout='batch_time', traj_key=('collector', 'traj_ids')), "
+                    "which keeps each slice inside one trajectory."
                 )
