@@ -895,9 +895,8 @@ class TestTrajectorySlices:
         ckpt = tmp_path / "vlearn" / "checkpoints" / "last.pt"
         first = torch.load(ckpt, weights_only=False)["replay_buffer"]
         first_ids = first["_storage"]["filled_rows"]["collector", "traj_ids"]
-        cfg = make_cfg(
-            "vlearn", tmp_path, *overrides, f"resume={ckpt}", "collector.total_frames=1200"
-        )
+        resume = (f"resume={ckpt}", "collector.total_frames=1200")
+        cfg = make_cfg("vlearn", tmp_path, *overrides, *resume)
         # the new collector counts from 0 again; the sampler refuses repeated ids
         assert common.train(cfg, vlearn_train.make_agent)["frames"] == 1200
         rows = torch.load(ckpt, weights_only=False)["replay_buffer"]["_storage"]
@@ -920,7 +919,9 @@ class TestTrajectorySlices:
         ],
         ids=["not-a-divisor", "prioritized"],
     )
-    def test_slice_buffer_refuses_what_it_cannot_sample(self, tmp_path, overrides, match):
+    def test_slice_buffer_refuses_what_it_cannot_sample(
+        self, tmp_path, overrides, match
+    ):
         rb_cfg = make_cfg("vlearn", tmp_path, *overrides).replay_buffer
         with pytest.raises(ValueError, match=match):
             common.make_replay_buffer(rb_cfg, batch_size=8, device="cpu")

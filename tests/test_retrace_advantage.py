@@ -117,9 +117,8 @@ def _slices(actor, num_slices: int = 4, time: int = 5, seed: int = 0) -> TensorD
     g = torch.Generator().manual_seed(seed)
     states = torch.randn(num_slices, time + 1, OBS_DIM, generator=g).cumsum(1)
     with torch.no_grad():
-        batch = actor(
-            TensorDict(observation=states[:, :-1].clone(), batch_size=[num_slices, time])
-        )
+        obs = states[:, :-1].clone()
+        batch = actor(TensorDict(observation=obs, batch_size=[num_slices, time]))
     flags = torch.zeros(num_slices, time, 1, dtype=torch.bool)
     batch["next"] = TensorDict(
         observation=states[:, 1:].clone(),

@@ -106,7 +106,9 @@ def _make_slice_buffer(rb_cfg, storage, slice_len: int, batch_size: int):
         strict_length=True,
         output_layout="batch_time",
     )
-    return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
+    return TensorDictReplayBuffer(
+        storage=storage, sampler=sampler, batch_size=batch_size
+    )
 
 
 # Where the collector numbers its trajectories (slice samplers find them by it).
