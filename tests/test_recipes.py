@@ -904,9 +904,19 @@ class TestTrajectorySlices:
         assert torch.equal(ids[: len(first_ids)], first_ids)
         assert ids[len(first_ids) :].min() > first_ids.max()
 
-    def test_lambda_without_slices_names_the_missing_key(self, tmp_path):
-        with pytest.raises(ValueError, match="replay_buffer.slice_len"):
-            make_vlearn_loss(tmp_path, "loss.advantage_lambda=0.95")
+    @pytest.mark.parametrize("option", ["advantage_lambda", "critic_lambda"])
+    def test_lambda_without_slices_names_the_missing_key(self, tmp_path, option):
+        with pytest.raises(ValueError, match=rf"loss.{option}=0.95.*slice_len"):
+            make_vlearn_loss(tmp_path, f"loss.{option}=0.95")
+
+    def test_critic_lambda_trains_on_slices(self, tmp_path):
+        overrides = ("replay_buffer.slice_len=8", "loss.critic_lambda=0.9")
+        summary = common.train(
+            make_cfg("vlearn", tmp_path, *overrides), vlearn_train.make_agent
+        )
+        values = read_scalar(Path(summary["run_dir"]), "train/loss_critic")
+        assert summary["updates"] == 150
+        assert values and all(math.isfinite(v) for _, v in values)
 
     @pytest.mark.parametrize(
         "overrides, match",

@@ -156,12 +156,13 @@ def make_loss_module(
 ) -> tuple[VLearnLoss, TargetUpdater]:
     """``VLearnLoss`` with its TRPL projection, and the target / old-policy updater."""
     p, lc = cfg.projection, cfg.loss
-    if lc.advantage_lambda > 0 and cfg.replay_buffer.get("slice_len") is None:
-        raise ValueError(
-            f"loss.advantage_lambda={lc.advantage_lambda} sums TD errors along "
-            "replayed trajectory slices: set replay_buffer.slice_len (e.g. 8, a "
-            "divisor of optim.batch_size), or loss.advantage_lambda=0."
-        )
+    for name in ("advantage_lambda", "critic_lambda"):
+        if lc[name] > 0 and cfg.replay_buffer.get("slice_len") is None:
+            raise ValueError(
+                f"loss.{name}={lc[name]} sums TD errors along replayed trajectory "
+                "slices: set replay_buffer.slice_len (e.g. 8, a divisor of "
+                f"optim.batch_size), or loss.{name}=0."
+            )
     projection = None
     if p.kind != "none":
         scale = action_dim if _bounds_per_action_dim(p) else 1
@@ -182,6 +183,7 @@ def make_loss_module(
         trust_region_coef=lc.trust_region_coef,
         advantage_normalization=lc.advantage_normalization,
         advantage_lambda=lc.advantage_lambda,
+        critic_lambda=lc.critic_lambda,
         ensemble_reduction=lc.ensemble_reduction,
         policy_gradient=lc.policy_gradient,
         dual_clip=lc.dual_clip,

@@ -20,6 +20,7 @@ __all__ = [
     "clip_fraction",
     "effective_sample_size",
     "importance_weights",
+    "off_policy_lambda_return",
     "retrace_advantage",
 ]
 
@@ -124,10 +125,67 @@ def retrace_advantage(
     """
     continues = gamma * lmbda * (1.0 - done.to(delta.dtype))
     # c_{t+1} (1 - d_t) gamma lambda: the weight of step t+1's advantage in step t's
-    carry = continues[..., :-1] * trace[..., 1:]
-    steps = [delta[..., -1]]
-    for t in range(delta.shape[-1] - 2, -1, -1):
-        steps.append(delta[..., t] + carry[..., t] * steps[-1])
+    return _backward_sum(delta, continues[..., :-1] * trace[..., 1:])
+
+
+def off_policy_lambda_return(
+    y: Tensor,
+    next_value: Tensor,
+    weight: Tensor,
+    trace: Tensor,
+    done: Tensor,
+    gamma: float,
+    lmbda: float,
+) -> Tensor:
+    r"""The critic's :math:`\lambda`-return along replayed slices, corrected as V-trace.
+
+    .. math::
+        y^\lambda_t = y_t + \gamma\lambda(1 - d_t)\,G_{t+1}, \qquad
+        G_k = \bar\rho_k\,\delta_k + \gamma\lambda\,c_k(1 - d_k)\,G_{k+1},
+        \qquad \delta_k = y_k - \bar V(s_k),
+
+    with :math:`G` past the slice's last step zero, so that step keeps its one-step
+    :math:`y`. :math:`y_t = r_t + \gamma(1 - \text{terminated}_t)\bar V(s_{t+1})` is
+    the paper's target (SPEC §3); the later steps' TD errors correct its bootstrap
+    :math:`\bar V(s_{t+1})` towards the current policy's value, each weighted by its
+    own action's :math:`\bar\rho_k` and by the traces :math:`c` of the actions
+    between. Step :math:`t`'s own action is corrected by the loss's weight on its
+    squared error, as at :math:`\lambda = 0`, where this is :math:`y` unchanged.
+    On-policy (:math:`\bar\rho = c \equiv 1`) it is the TD(:math:`\lambda`)
+    return :math:`\bar V(s_t) + \mathrm{GAE}_t`; at :math:`\lambda = 1` it is
+    :math:`r_t + \gamma v_{t+1}` with V-trace's target :math:`v` (Espeholt et al.,
+    2018). :math:`\bar V(s_k)` is read from step :math:`k-1`'s next state, which is
+    the same state within a trajectory; where an episode ended at :math:`k-1` they
+    differ, and there :math:`(1 - d_{k-1})` drops :math:`G_k`.
+
+    Args:
+        y (Tensor): the one-step targets, shape ``[*batch, time]``.
+        next_value (Tensor): :math:`\bar V(s_{t+1})` of the target critics (combined
+            over the ensemble as in ``y``), same shape.
+        weight (Tensor): :math:`\bar\rho_t`, the critic's truncated weights.
+        trace (Tensor): :math:`c_t = \min(1, \tilde\pi/b)`.
+        done (Tensor): :math:`d_t`, the trajectory ends after step :math:`t`.
+        gamma (float): the discount.
+        lmbda (float): :math:`\lambda \in [0, 1]`.
+
+    Returns:
+        :math:`y^\lambda`, with the shape of ``y``.
+    """
+    if y.shape[-1] < 2:
+        return y
+    continues = gamma * lmbda * (1.0 - done.to(y.dtype))
+    delta = y[..., 1:] - next_value[..., :-1]
+    later = _backward_sum(
+        weight[..., 1:] * delta, continues[..., 1:-1] * trace[..., 1:-1]
+    )
+    return torch.cat([y[..., :-1] + continues[..., :-1] * later, y[..., -1:]], dim=-1)
+
+
+def _backward_sum(x: Tensor, carry: Tensor) -> Tensor:
+    """``out_t = x_t + carry_t · out_{t+1}`` along the last dimension, from its end."""
+    steps = [x[..., -1]]
+    for t in range(x.shape[-1] - 2, -1, -1):
+        steps.append(x[..., t] + carry[..., t] * steps[-1])
     return torch.stack(steps[::-1], dim=-1)
 
 

@@ -26,6 +26,7 @@ from torchrl_vlearn.objectives._targets import (
     clip_fraction,
     effective_sample_size,
     importance_weights,
+    off_policy_lambda_return,
     retrace_advantage,
 )
 from torchrl_vlearn.modules import gaussian_entropy, gaussian_kl, trust_region_distance
@@ -126,6 +127,13 @@ class VLearnLoss(LossModule):
             be trajectory slices, ``[num_slices, time]`` with time last, as
             ``SliceSampler(..., output_layout="batch_time")`` samples them. The critic
             keeps its one-step target. Defaults to ``0.0``.
+        critic_lambda (float, optional): :math:`\lambda` of the critic's target. ``0``
+            is the paper's one-step :math:`y` (SPEC §3). In :math:`(0, 1]` the target
+            is the off-policy :math:`\lambda`-return along replayed slices, the later
+            steps' TD errors of the target critics weighted as V-trace weights them
+            (:func:`~torchrl_vlearn.objectives.off_policy_lambda_return`); the batch
+            must be trajectory slices, as for ``advantage_lambda``. Defaults to
+            ``0.0``.
         ensemble_reduction (str, optional): how the critic ensemble's values combine in
             the targets and the advantage: ``"min"`` (SPEC §3, pessimistic) or
             ``"mean"``. With small rewards and :math:`\gamma` near 1, the min's downward
@@ -299,6 +307,7 @@ class VLearnLoss(LossModule):
         trust_region_coef: float = 1.0,
         advantage_normalization: bool = False,
         advantage_lambda: float = 0.0,
+        critic_lambda: float = 0.0,
         ensemble_reduction: str = "min",
         policy_gradient: str = "ratio",
         dual_clip: float = 3.0,
@@ -339,11 +348,15 @@ class VLearnLoss(LossModule):
                 f"dual_clip={dual_clip!r}: the negative-advantage truncation must be at "
                 f"least ratio_clip={ratio_clip!r} (equal gives the 'ratio' estimator)."
             )
-        if not 0.0 <= advantage_lambda <= 1.0:
-            raise ValueError(
-                f"advantage_lambda={advantage_lambda!r}: lambda must be in [0, 1] (0 is "
-                "the paper's one-step advantage)."
-            )
+        for name, lmbda in (
+            ("advantage_lambda", advantage_lambda),
+            ("critic_lambda", critic_lambda),
+        ):
+            if not 0.0 <= lmbda <= 1.0:
+                raise ValueError(
+                    f"{name}={lmbda!r}: lambda must be in [0, 1] (0 is the paper's "
+                    "one-step estimate)."
+                )
         super().__init__()
         self.convert_to_functional(
             actor_network, "actor_network", create_target_params=True
@@ -366,6 +379,7 @@ class VLearnLoss(LossModule):
         self._use_entropy = entropy_coef > 0
         self.advantage_normalization = advantage_normalization
         self.advantage_lambda = float(advantage_lambda)
+        self.critic_lambda = float(critic_lambda)
         self.ensemble_reduction = ensemble_reduction
         self._combine = _ENSEMBLE_REDUCTIONS[ensemble_reduction]
         self.policy_gradient = policy_gradient
@@ -610,7 +624,8 @@ class VLearnLoss(LossModule):
     ) -> tuple[Tensor, dict[str, Tensor]]:
         r"""The critic loss of the chosen variant, summed over the ensemble (SPEC §3).
 
-        For ``"wis"``, :math:`\sum_i \bar\rho\,\ell(V_i(s), y)` per sample, reduced.
+        For ``"wis"``, :math:`\sum_i \bar\rho\,\ell(V_i(s), y)` per sample, reduced;
+        :math:`y` is the off-policy :math:`\lambda`-return if ``critic_lambda > 0``.
 
         Args:
             tensordict: the minibatch.
@@ -626,7 +641,19 @@ class VLearnLoss(LossModule):
             values = self.value_predictions(tensordict, online_next=False)
         with torch.no_grad():
             weight = self._weights(tensordict, policy)
-            y = self._bootstrap(tensordict, self._combine(values["target_next_value"]))
+            target_next_value = self._combine(values["target_next_value"])
+            y = self._bootstrap(tensordict, target_next_value)
+            if self.critic_lambda > 0:
+                keys = self.tensor_keys
+                y = off_policy_lambda_return(
+                    y,
+                    target_next_value.reshape(y.shape),
+                    weight,
+                    self._traces(tensordict, policy),
+                    tensordict.get(("next", keys.done)).reshape(y.shape),
+                    self.value_estimator.gamma,
+                    self.critic_lambda,
+                )
             target_value = values.get("target_value")
             if target_value is not None:
                 target_value = self._combine(target_value)
@@ -668,10 +695,12 @@ class VLearnLoss(LossModule):
             advantage = advantage - self._combine(values["value"].detach())
             if self.advantage_lambda > 0:
                 done = tensordict.get(("next", keys.done)).reshape(advantage.shape)
-                trace = importance_weights(log_prob.detach(), behaviour, 1.0)
-                gamma = self.value_estimator.gamma
                 advantage = retrace_advantage(
-                    advantage, trace, done, gamma, self.advantage_lambda
+                    advantage,
+                    self._traces(tensordict, policy),
+                    done,
+                    self.value_estimator.gamma,
+                    self.advantage_lambda,
                 )
             used = advantage
             if self.advantage_normalization:
@@ -732,6 +761,14 @@ class VLearnLoss(LossModule):
             policy.get(self.tensor_keys.proj_log_prob).detach(),
             tensordict.get(self.tensor_keys.behaviour_log_prob),
             self.ratio_clip,
+        )
+
+    def _traces(self, tensordict: TensorDictBase, policy: TensorDictBase) -> Tensor:
+        """Retrace's ``c = min(1, π̃/b)``, without gradient, for the λ estimates."""
+        return importance_weights(
+            policy.get(self.tensor_keys.proj_log_prob).detach(),
+            tensordict.get(self.tensor_keys.behaviour_log_prob),
+            1.0,
         )
 
     def _bootstrap(self, tensordict: TensorDictBase, next_value: Tensor) -> Tensor:
@@ -822,7 +859,7 @@ class VLearnLoss(LossModule):
                     "Store whole transitions (the collector's output, with its 'next' "
                     "entries)."
                 )
-        if self.advantage_lambda > 0:
+        if self._slice_option is not None:
             self._check_slices(tensordict)
         if self.check_inputs and not torch.compiler.is_compiling():
             for key in (keys.behaviour_log_prob, ("next", keys.reward)):
@@ -832,15 +869,24 @@ class VLearnLoss(LossModule):
                         "collector (a zero-density behaviour action gives -inf)."
                     )
 
+    @property
+    def _slice_option(self) -> str | None:
+        """The option that needs trajectory slices, as ``name=value``, or ``None``."""
+        for name in ("advantage_lambda", "critic_lambda"):
+            if getattr(self, name) > 0:
+                return f"{name}={getattr(self, name)}"
+        return None
+
     def _check_slices(self, tensordict: TensorDictBase) -> None:
-        """``advantage_lambda > 0``: the batch's last dimension must be time."""
+        """A λ estimate: the batch's last dimension must be time."""
+        option = self._slice_option
         if tensordict.batch_dims < 2:
             raise ValueError(
-                f"advantage_lambda={self.advantage_lambda} sums TD errors along "
-                "replayed trajectory slices, so the batch must be [num_slices, time]; "
-                f"it has batch_size={list(tensordict.batch_size)}. Sample with "
+                f"{option} sums TD errors along replayed trajectory slices, so the "
+                "batch must be [num_slices, time]; it has "
+                f"batch_size={list(tensordict.batch_size)}. Sample with "
                 "SliceSampler(slice_len=..., output_layout='batch_time') (the recipes: "
-                "replay_buffer.slice_len), or use advantage_lambda=0."
+                f"replay_buffer.slice_len), or set {option.split('=')[0]}=0."
             )
         if not self.check_inputs or torch.compiler.is_compiling():
             return
@@ -853,7 +899,7 @@ class VLearnLoss(LossModule):
             same = torch.isclose(nxt, now).flatten(earlier.batch_dims).all(-1)
             if not bool((same | done).all()):
                 raise ValueError(
-                    f"advantage_lambda={self.advantage_lambda}: the batch is not "
+                    f"{option}: the batch is not "
                     f"trajectory slices along its last dimension: ('next', {key!r}) at "
                     f"step t differs from {key!r} at step t+1 where the episode goes "
                     "on. Sample with SliceSampler(slice_len=..., "

@@ -108,6 +108,7 @@ class VLearnLossConfig(LossConfig):
     trust_region_coef: float = 1.0  # alpha_TR
     advantage_normalization: bool = False
     advantage_lambda: float = 0.0  # 0: one-step (SPEC §4); > 0: [slices, time] batches
+    critic_lambda: float = 0.0  # 0: one-step target (SPEC §3); > 0: [slices, time]
     ensemble_reduction: str = "min"  # "min" (SPEC §3) or "mean"
     policy_gradient: str = "ratio"  # "ratio" (SPEC §4), "truncated_score", "dual_clip"
     dual_clip: float = 3.0  # ratio truncation for negative advantages ("dual_clip")
