@@ -103,6 +103,12 @@ def test_critic_lambda_outside_zero_one_is_refused():
         _loss(0.0, critic_lambda=-0.1)
 
 
+@pytest.mark.parametrize("critic_loss", ["vtrace", "none"])
+def test_critic_lambda_is_refused_outside_the_weighted_target(critic_loss):
+    with pytest.raises(ValueError, match=rf"critic_loss='{critic_loss}'.*critic_lambda=0"):
+        _loss(0.0, critic_lambda=0.9, critic_loss=critic_loss)
+
+
 def test_a_flat_batch_is_refused_with_critic_lambda():
     loss = _loss(0.0, critic_lambda=0.9)
     batch = _slices(loss.actor_network).reshape(-1)

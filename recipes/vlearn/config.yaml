@@ -71,7 +71,7 @@ loss:
   trust_region_coef: 1.0       # alpha_TR, weight of d(pi, sg(projected pi)) in the actor loss
   advantage_normalization: false  # standardise the advantage over the batch
   advantage_lambda: 0.0        # actor's advantage: 0 one-step TD (SPEC §4) | (0, 1] off-policy GAE along replayed slices (needs replay_buffer.slice_len)
-  critic_lambda: 0.0           # critic's target: 0 one-step y (SPEC §3) | (0, 1] off-policy lambda-return, V-trace-weighted, along replayed slices (needs replay_buffer.slice_len)
+  critic_lambda: 0.0           # critic's target: 0 one-step y (SPEC §3) | (0, 1] off-policy lambda-return, V-trace-weighted, along replayed slices (needs replay_buffer.slice_len; critic_loss=wis only)
   entropy_coef: 0.0            # entropy bonus weight (off by default)
   old_policy_tau: 5.0e-3       # Polyak rate of the old policy pi_old (SPEC §2)
   old_policy_hard_copy_every: 0  # > 0: copy pi_old from the actor every this many updates instead

@@ -132,8 +132,8 @@ class VLearnLoss(LossModule):
             is the off-policy :math:`\lambda`-return along replayed slices, the later
             steps' TD errors of the target critics weighted as V-trace weights them
             (:func:`~torchrl_vlearn.objectives.off_policy_lambda_return`); the batch
-            must be trajectory slices, as for ``advantage_lambda``. Defaults to
-            ``0.0``.
+            must be trajectory slices, as for ``advantage_lambda``. Only with
+            ``critic_loss="wis"``. Defaults to ``0.0``.
         ensemble_reduction (str, optional): how the critic ensemble's values combine in
             the targets and the advantage: ``"min"`` (SPEC §3, pessimistic) or
             ``"mean"``. With small rewards and :math:`\gamma` near 1, the min's downward
@@ -357,6 +357,14 @@ class VLearnLoss(LossModule):
                     f"{name}={lmbda!r}: lambda must be in [0, 1] (0 is the paper's "
                     "one-step estimate)."
                 )
+        if critic_lambda > 0 and critic_loss != "wis":
+            # V-trace and the unweighted ablation have targets of their own; summing
+            # V-trace-weighted TD errors into them would be neither variant.
+            raise ValueError(
+                f"critic_lambda={critic_lambda!r} is Vlearn's weighted target "
+                f"(critic_loss='wis'); critic_loss={critic_loss!r} keeps its one-step "
+                "target. Use critic_loss='wis' or critic_lambda=0."
+            )
         super().__init__()
         self.convert_to_functional(
             actor_network, "actor_network", create_target_params=True
