@@ -30,6 +30,16 @@ def _one_step(reward, next_value, terminated):
     return reward + GAMMA * (~terminated) * next_value
 
 
+def _replayed(seed, batch, time):
+    """Random slices with truncated weights and their one-step targets."""
+    value, next_value, reward, done, terminated, log_ratio = _trajectories(
+        seed, batch, time
+    )
+    rho = log_ratio.exp().clamp_max(1.0)
+    y = _one_step(reward, next_value, terminated)
+    return value, next_value, reward, done, terminated, log_ratio, rho, y
+
+
 @settings(max_examples=40, deadline=None)
 @given(lmbda=st.floats(0.0, 1.0), **_shapes)
 def test_on_policy_it_is_torchrl_td_lambda_return(lmbda, seed, batch, time):
@@ -49,11 +59,9 @@ def test_on_policy_it_is_torchrl_td_lambda_return(lmbda, seed, batch, time):
 @settings(max_examples=40, deadline=None)
 @given(**_shapes)
 def test_lambda_one_bootstraps_on_the_vtrace_target(seed, batch, time):
-    value, next_value, reward, done, terminated, log_ratio = _trajectories(
+    value, next_value, reward, done, terminated, log_ratio, rho, y = _replayed(
         seed, batch, time
     )
-    rho = log_ratio.exp().clamp_max(1.0)
-    y = _one_step(reward, next_value, terminated)
     ours = off_policy_lambda_return(y, next_value, rho, rho, done, GAMMA, 1.0)
     _, vtrace_target = vtrace_advantage_estimate(
         GAMMA, log_ratio.unsqueeze(-1), torch.zeros_like(log_ratio).unsqueeze(-1),
@@ -74,11 +82,7 @@ def test_lambda_one_bootstraps_on_the_vtrace_target(seed, batch, time):
 @settings(max_examples=20, deadline=None)
 @given(**_shapes)
 def test_lambda_zero_is_the_one_step_target(seed, batch, time):
-    _, next_value, reward, done, terminated, log_ratio = _trajectories(
-        seed, batch, time
-    )
-    rho = log_ratio.exp().clamp_max(1.0)
-    y = _one_step(reward, next_value, terminated)
+    _, next_value, _, done, _, _, rho, y = _replayed(seed, batch, time)
     ours = off_policy_lambda_return(y, next_value, rho, rho, done, GAMMA, 0.0)
     assert torch.equal(ours, y)
 

@@ -657,7 +657,7 @@ class VLearnLoss(LossModule):
                     y,
                     target_next_value.reshape(y.shape),
                     weight,
-                    self._traces(tensordict, policy),
+                    self._weights(tensordict, policy, clip=1.0),
                     tensordict.get(("next", keys.done)).reshape(y.shape),
                     self.value_estimator.gamma,
                     self.critic_lambda,
@@ -705,7 +705,7 @@ class VLearnLoss(LossModule):
                 done = tensordict.get(("next", keys.done)).reshape(advantage.shape)
                 advantage = retrace_advantage(
                     advantage,
-                    self._traces(tensordict, policy),
+                    self._weights(tensordict, policy, clip=1.0),
                     done,
                     self.value_estimator.gamma,
                     self.advantage_lambda,
@@ -764,19 +764,15 @@ class VLearnLoss(LossModule):
         loss = self._reduce_loss(loss, tensordict, weights=self._priority(tensordict))
         return loss, {"entropy": entropy.detach()}
 
-    def _weights(self, tensordict: TensorDictBase, policy: TensorDictBase) -> Tensor:
+    def _weights(
+        self, tensordict: TensorDictBase, policy: TensorDictBase, clip: float | None = None
+    ) -> Tensor:
+        """``min(clip, π̃/b)`` without gradient: ρ̄ at ``ratio_clip`` (the default), or
+        Retrace's traces ``c`` at ``clip=1`` for the λ estimates."""
         return importance_weights(
             policy.get(self.tensor_keys.proj_log_prob).detach(),
             tensordict.get(self.tensor_keys.behaviour_log_prob),
-            self.ratio_clip,
-        )
-
-    def _traces(self, tensordict: TensorDictBase, policy: TensorDictBase) -> Tensor:
-        """Retrace's ``c = min(1, π̃/b)``, without gradient, for the λ estimates."""
-        return importance_weights(
-            policy.get(self.tensor_keys.proj_log_prob).detach(),
-            tensordict.get(self.tensor_keys.behaviour_log_prob),
-            1.0,
+            self.ratio_clip if clip is None else clip,
         )
 
     def _bootstrap(self, tensordict: TensorDictBase, next_value: Tensor) -> Tensor:
@@ -879,22 +875,23 @@ class VLearnLoss(LossModule):
 
     @property
     def _slice_option(self) -> str | None:
-        """The option that needs trajectory slices, as ``name=value``, or ``None``."""
+        """The name of the λ option that needs trajectory slices, or ``None``."""
         for name in ("advantage_lambda", "critic_lambda"):
             if getattr(self, name) > 0:
-                return f"{name}={getattr(self, name)}"
+                return name
         return None
 
     def _check_slices(self, tensordict: TensorDictBase) -> None:
         """A λ estimate: the batch's last dimension must be time."""
-        option = self._slice_option
+        name = self._slice_option
+        option = f"{name}={getattr(self, name)}"
         if tensordict.batch_dims < 2:
             raise ValueError(
                 f"{option} sums TD errors along replayed trajectory slices, so the "
                 "batch must be [num_slices, time]; it has "
                 f"batch_size={list(tensordict.batch_size)}. Sample with "
                 "SliceSampler(slice_len=..., output_layout='batch_time') (the recipes: "
-                f"replay_buffer.slice_len), or set {option.split('=')[0]}=0."
+                f"replay_buffer.slice_len), or set {name}=0."
             )
         if not self.check_inputs or torch.compiler.is_compiling():
             return
