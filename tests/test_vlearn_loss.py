@@ -359,6 +359,58 @@ class TestVLearnLoss:
         ):
             torch.testing.assert_close(grad, expected_grad)
 
+    @pytest.mark.parametrize("option", ["advantage_centering", "advantage_normalization"])
+    def test_vlearn_loss_centres_or_standardises_the_advantage_over_the_batch(
+        self, tiny_actor, tiny_critic, option
+    ):
+        torch.manual_seed(0)
+        loss = make_loss(tiny_actor, tiny_critic, ratio_clip=1.5, **{option: True})
+        batch = hand_batch(tiny_actor)
+        out = loss(batch.clone())
+        log_prob, advantage = hand_log_prob_and_advantage(loss, batch)
+        used = advantage - advantage.mean()
+        if option == "advantage_normalization":
+            used = used / advantage.std()
+        rho = importance_weights(log_prob, batch["action_log_prob"], 1.5)
+        expected = -(rho * used).mean()
+        torch.testing.assert_close(out["loss_actor"], expected)
+        # the diagnostics report the advantage before it is centred
+        torch.testing.assert_close(out["advantage_mean"], advantage.mean())
+        params = list(loss.actor_network_params.values(True, True))
+        for grad, expected_grad in zip(
+            torch.autograd.grad(out["loss_actor"], params),
+            torch.autograd.grad(expected, params),
+        ):
+            torch.testing.assert_close(grad, expected_grad)
+
+    def test_vlearn_loss_centred_advantage_ignores_a_constant_shift_of_the_rewards(
+        self, tiny_actor, tiny_critic
+    ):
+        # A constant added to every reward shifts every advantage by it; centred, the
+        # actor's loss and gradient do not see it (uncentred they do).
+        batch = hand_batch(tiny_actor)
+        shifted = batch.clone()
+        shifted["next", "reward"] += 5.0
+        # without terminations, the shift reaches every advantage alike
+        for data in (batch, shifted):
+            data["next", "terminated"].zero_()
+        results = {}
+        for centring in (False, True):
+            for name, data in (("plain", batch), ("shifted", shifted)):
+                torch.manual_seed(0)
+                loss = make_loss(
+                    tiny_actor, tiny_critic, ratio_clip=1.5, advantage_centering=centring
+                )
+                out = loss(data.clone())
+                params = list(loss.actor_network_params.values(True, True))
+                results[centring, name] = torch.autograd.grad(out["loss_actor"], params)
+        for a, b in zip(results[True, "plain"], results[True, "shifted"]):
+            torch.testing.assert_close(a, b)
+        assert not all(
+            torch.allclose(a, b)
+            for a, b in zip(results[False, "plain"], results[False, "shifted"])
+        )
+
     def test_vlearn_loss_dual_clip_at_ratio_clip_is_the_ratio_estimator(
         self, tiny_actor, tiny_critic
     ):

@@ -70,6 +70,7 @@ loss:
   ratio_clip: 1.0              # importance-weight truncation eps_rho (SPEC §3)
   trust_region_coef: 1.0       # alpha_TR, weight of d(pi, sg(projected pi)) in the actor loss
   advantage_normalization: false  # standardise the advantage over the batch
+  advantage_centering: false   # subtract the advantage's batch mean only (a constant baseline; normalization implies it)
   advantage_lambda: 0.0        # actor's advantage: 0 one-step TD (SPEC §4) | (0, 1] off-policy GAE along replayed slices (needs replay_buffer.slice_len)
   critic_lambda: 0.0           # critic's target: 0 one-step y (SPEC §3) | (0, 1] off-policy lambda-return, V-trace-weighted, along replayed slices (needs replay_buffer.slice_len; critic_loss=wis only)
   entropy_coef: 0.0            # entropy bonus weight (off by default)

@@ -182,6 +182,7 @@ def make_loss_module(
         ratio_clip=lc.ratio_clip,
         trust_region_coef=lc.trust_region_coef,
         advantage_normalization=lc.advantage_normalization,
+        advantage_centering=lc.advantage_centering,
         advantage_lambda=lc.advantage_lambda,
         critic_lambda=lc.critic_lambda,
         ensemble_reduction=lc.ensemble_reduction,

@@ -118,6 +118,13 @@ class VLearnLoss(LossModule):
         trust_region_coef (float, optional): :math:`\alpha_{TR}`. Defaults to ``1.0``.
         advantage_normalization (bool, optional): standardise :math:`\hat A` over the
             batch. Defaults to ``False``.
+        advantage_centering (bool, optional): subtract the batch mean of :math:`\hat A`
+            (a constant baseline) without dividing by its standard deviation, so the
+            actor's step keeps its scale against the trust-region term. With truncated
+            weights a negative mean advantage is not harmless: it lowers
+            :math:`\min(\tilde\pi/b, \epsilon_\rho)` of every replayed action and
+            moves the policy away from its data. ``advantage_normalization`` centres as
+            well. Defaults to ``False``.
         advantage_lambda (float, optional): :math:`\lambda` of the actor's advantage.
             ``0`` is the paper's one-step :math:`\hat A = r + \gamma V(s') - V(s)`, on
             batches of any shape. In :math:`(0, 1]` the advantage sums the TD errors of
@@ -306,6 +313,7 @@ class VLearnLoss(LossModule):
         ratio_clip: float = 1.0,
         trust_region_coef: float = 1.0,
         advantage_normalization: bool = False,
+        advantage_centering: bool = False,
         advantage_lambda: float = 0.0,
         critic_lambda: float = 0.0,
         ensemble_reduction: str = "min",
@@ -386,6 +394,7 @@ class VLearnLoss(LossModule):
         self.register_coeff_buffer("entropy_coef", float(entropy_coef))
         self._use_entropy = entropy_coef > 0
         self.advantage_normalization = advantage_normalization
+        self.advantage_centering = advantage_centering
         self.advantage_lambda = float(advantage_lambda)
         self.critic_lambda = float(critic_lambda)
         self.ensemble_reduction = ensemble_reduction
@@ -711,8 +720,10 @@ class VLearnLoss(LossModule):
                     self.advantage_lambda,
                 )
             used = advantage
+            if self.advantage_normalization or self.advantage_centering:
+                used = advantage - advantage.mean()
             if self.advantage_normalization:
-                used = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
+                used = used / advantage.std().clamp_min(1e-6)
         ratio = importance_weights(log_prob, behaviour, self.ratio_clip)
         if self.policy_gradient == "truncated_score":
             # value rho_bar, gradient rho_bar * grad log pi~: truncated samples still pull

@@ -107,6 +107,7 @@ class VLearnLossConfig(LossConfig):
     ratio_clip: float = 1.0  # epsilon_rho
     trust_region_coef: float = 1.0  # alpha_TR
     advantage_normalization: bool = False
+    advantage_centering: bool = False  # subtract the batch mean only
     advantage_lambda: float = 0.0  # 0: one-step (SPEC §4); > 0: [slices, time] batches
     critic_lambda: float = 0.0  # 0: one-step target (SPEC §3); > 0: [slices, time]
     ensemble_reduction: str = "min"  # "min" (SPEC §3) or "mean"

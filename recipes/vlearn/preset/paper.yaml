@@ -25,6 +25,7 @@ loss:
   ratio_clip: 1.0
   trust_region_coef: 1.0
   advantage_normalization: false
+  advantage_centering: false
   entropy_coef: 0.0
   old_policy_tau: 5.0e-3
   old_policy_hard_copy_every: 0
