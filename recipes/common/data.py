@@ -88,7 +88,9 @@ def _make_slice_buffer(rb_cfg, storage, slice_len: int, batch_size: int):
         raise ValueError(
             "replay_buffer.slice_len with replay_buffer.prioritized=true is not "
             "supported: the loss's per-sample priorities are not per slice. Set "
-            "replay_buffer.prioritized=false or replay_buffer.slice_len=null."
+            "replay_buffer.prioritized=false, or replay_buffer.slice_len=null with "
+            "loss.critic_lambda=0 and loss.advantage_lambda=0 (preset=fast sets "
+            "slice_len for its critic_lambda)."
         )
     if slice_len < 1 or batch_size % slice_len:
         raise ValueError(

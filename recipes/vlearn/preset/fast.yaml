@@ -13,6 +13,14 @@ network:
   architecture: residual
   hidden_sizes: [128]
   residual_expansion: 4
+replay_buffer:
+  # Batches of 8-step trajectory slices (32 x 8 = 256 transitions), for critic_lambda.
+  slice_len: 8
 loss:
   # The old policy follows the actor 10x faster: the trust region moves with it.
   old_policy_tau: 0.05
+  # The critic's target is the off-policy lambda-return along the replayed slices
+  # (V-trace-weighted); the actor keeps the one-step advantage. Added 2026-12-19: ahead
+  # of the preset without it on cheetah-run and dog-stand, level on walker-walk at 100k
+  # frames (docs/RESULTS.md, "The critic's off-policy lambda-return ...").
+  critic_lambda: 0.95
