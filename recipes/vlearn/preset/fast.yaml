@@ -22,5 +22,6 @@ loss:
   # The critic's target is the off-policy lambda-return along the replayed slices
   # (V-trace-weighted); the actor keeps the one-step advantage. Added 2026-12-19: ahead
   # of the preset without it on cheetah-run and dog-stand, level on walker-walk at 100k
-  # frames (docs/RESULTS.md, "The critic's off-policy lambda-return ...").
+  # frames; level on cheetah-run and dog-stand at 200k (sooner, not further; docs/RESULTS.md,
+  # "The critic's off-policy lambda-return ...").
   critic_lambda: 0.95
