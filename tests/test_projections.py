@@ -479,6 +479,29 @@ class TestEntropyControl:
         )
         assert torch.equal(proj(loc, scale, old_loc, old_scale)[1], scale)
 
+    @pytest.mark.parametrize("cov_type", ["diag", "full"])
+    def test_entropy_floor_that_does_not_bind_changes_no_value_or_gradient(
+        self, cov_type
+    ):
+        # A floor below every state's entropy must leave training bit-for-bit as it was
+        # without one (its factor is exp(0) = 1), not merely close: ablations rely on it.
+        loc, scale, old_loc, old_scale = far_pair((7,), 3, cov_type)
+
+        def project(control):
+            proj = GaussianProjection(
+                "kl", MEAN_BOUND, COV_BOUND, cov_type=cov_type, entropy_control=control
+            )
+            m, s = loc.clone().requires_grad_(), scale.clone().requires_grad_()
+            new_loc, new_scale = proj(m, s, old_loc, old_scale)
+            (new_loc.sin().sum() + new_scale.cos().sum()).backward()
+            return new_loc, new_scale, m.grad, s.grad
+
+        without = project(None)
+        # below every projected state's entropy: the floor acts on the projection's output
+        target = float(pm.gaussian_entropy(without[1], cov_type).min()) - 1.0
+        for got, expected in zip(project(EntropyControl(target)), without):
+            assert torch.equal(got, expected)
+
     def test_entropy_control_equality_lowers_entropy_to_bound(self):
         loc, scale, old_loc, old_scale = near_pair((5,), 3, "diag")
         target = float(pm.gaussian_entropy(scale).min()) - 1.0
