@@ -498,7 +498,7 @@ class TestEntropyControl:
 
         without = project(None)
         # below every projected state's entropy: the floor acts on the projection's output
-        target = float(pm.gaussian_entropy(without[1], cov_type).min()) - 1.0
+        target = float(pm.gaussian_entropy(without[1].detach(), cov_type).min()) - 1.0
         for got, expected in zip(project(EntropyControl(target)), without):
             assert torch.equal(got, expected)
 
