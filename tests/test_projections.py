@@ -479,7 +479,7 @@ class TestEntropyControl:
         )
         assert torch.equal(proj(loc, scale, old_loc, old_scale)[1], scale)
 
-    @pytest.mark.parametrize("cov_type", ["diag", "full"])
+    @pytest.mark.parametrize("cov_type", COV_TYPES)
     def test_entropy_floor_that_does_not_bind_changes_no_value_or_gradient(
         self, cov_type
     ):
