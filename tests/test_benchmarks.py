@@ -149,7 +149,10 @@ def test_diagnostics_plot_reads_the_logged_scalars(tmp_path):
     from tests.test_recipes import make_cfg
     from torchrl_vlearn import diagnostics
 
-    summary = vlearn_train.main(make_cfg("vlearn", tmp_path))
+    # with entropy control, so that its panel is logged too
+    summary = vlearn_train.main(
+        make_cfg("vlearn", tmp_path, "projection.entropy.enabled=true")
+    )
     run_dir = Path(summary["run_dir"])
     found = diagnostics.read_diagnostics(run_dir)
     assert set(found) == set(diagnostics.PANELS)

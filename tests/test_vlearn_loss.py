@@ -20,7 +20,7 @@ from torchrl_vlearn.objectives._targets import (
     importance_weights,
 )
 
-from torchrl_vlearn.modules import TRPLProjection
+from torchrl_vlearn.modules import EntropyControl, TRPLProjection, gaussian_entropy
 
 GAMMA = 0.9
 LOSSES = ("loss_critic", "loss_actor", "loss_trust_region")
@@ -719,6 +719,44 @@ class TestVLearnLossDiagnostics:
         out = loss(batch)
         assert out["mean_bound_active"].item() > 0.5
         assert out["cov_bound_active"].item() > 0.5
+
+    @pytest.mark.parametrize("floor", ["below_all", "between", "above_all"])
+    def test_vlearn_loss_reports_the_share_of_states_held_at_the_entropy_floor(
+        self, tiny_actor, tiny_critic, batch, floor
+    ):
+        free = make_loss(tiny_actor, tiny_critic, projection=make_projection())
+        perturb_(free.target_actor_network_params, 0.3, seed=4)
+        with torch.no_grad():
+            proj_scale = free.policy_params(batch)[free.tensor_keys.proj_scale]
+            entropy = gaussian_entropy(proj_scale).sort().values
+        # A floor in the widest gap between two states' entropies, so that rounding
+        # cannot move a state across it.
+        gaps = entropy[1:] - entropy[:-1]
+        widest = int(gaps.argmax())
+        assert gaps[widest] > 1e-2
+        beta, expected = {
+            "below_all": (entropy[0].item() - 1.0, 0.0),
+            "between": (
+                (entropy[widest] + entropy[widest + 1]).item() / 2,
+                (widest + 1) / len(entropy),
+            ),
+            "above_all": (entropy[-1].item() + 1.0, 1.0),
+        }[floor]
+        projection = TRPLProjection(
+            "kl", 0.05, 0.005, entropy_control=EntropyControl(target=beta)
+        )
+        floored = make_loss(tiny_actor, tiny_critic, projection=projection)
+        floored.target_actor_network_params.update_(free.target_actor_network_params)
+        out = floored(batch)
+        assert "entropy_bound_active" in floored.out_keys
+        assert out["entropy_bound_active"].item() == pytest.approx(expected)
+
+    def test_vlearn_loss_reports_no_entropy_floor_without_entropy_control(
+        self, tiny_actor, tiny_critic, batch
+    ):
+        loss = make_loss(tiny_actor, tiny_critic, projection=make_projection())
+        assert "entropy_bound_active" not in loss.out_keys
+        assert "entropy_bound_active" not in loss(batch).keys()
 
 
 class TestVLearnLossInputs:

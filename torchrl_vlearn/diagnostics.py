@@ -36,6 +36,7 @@ PANELS = {
     "clip fraction": ("train/clip_fraction",),
     "mean bound active": ("train/mean_bound_active",),
     "cov bound active": ("train/cov_bound_active",),
+    "entropy bound active": ("train/entropy_bound_active",),
     "KL(projected to old)": ("train/kl_projected_old",),
     "advantage SNR: abs(mean) / std": ("train/advantage_mean", "train/advantage_std"),
     "policy entropy": ("train/entropy",),
@@ -106,8 +107,10 @@ def main(argv: list[str] | None = None) -> str:
             f"No run under {args.runs} logged Vlearn's diagnostics (scalars/train/ess.csv "
             "and friends): pass Vlearn run directories written with logger.backend=csv."
         )
+    # a panel only some runs log (the entropy bound's) is left out when none of these did
+    panels = [p for p in PANELS if any(p in r for runs in groups.values() for r in runs)]
     cols = 3
-    rows = -(-len(PANELS) // cols)
+    rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.2 * rows), squeeze=False)
     table = [
         "| task | method | panel | start of learning | end |",
@@ -115,7 +118,7 @@ def main(argv: list[str] | None = None) -> str:
     ]
     # one colour per (task, method) in every panel, also where a run lacks a panel
     colors = {key: f"C{i}" for i, key in enumerate(sorted(groups))}
-    for ax, panel in zip(axes.flat, PANELS):
+    for ax, panel in zip(axes.flat, panels):
         for (task, method), runs in sorted(groups.items()):
             series = [r[panel] for r in runs if panel in r]
             if not series:
@@ -135,7 +138,7 @@ def main(argv: list[str] | None = None) -> str:
             )
         ax.set(title=panel, xlabel="frames")
         ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
-    for ax in axes.flat[len(PANELS) :]:
+    for ax in axes.flat[len(panels) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
     out = Path(args.out)

@@ -224,13 +224,19 @@ class GaussianProjection(nn.Module):
         """Advance the entropy schedule by one step (call once per update)."""
         self.entropy_step.add_(1)
 
+    def entropy_bound(self) -> Tensor | None:
+        r"""The entropy bound :math:`\beta_t` in force now (nats, the whole Gaussian), or
+        ``None`` without entropy control."""
+        if self.entropy_control is None:
+            return None
+        return self.entropy_control.bound(self.entropy_step)
+
     def _control_entropy(self, scale: Tensor) -> Tensor:
-        control = self.entropy_control
         k = scale.shape[-1]
         entropy = pm.gaussian_entropy(scale, self.cov_type)
-        beta = control.bound(self.entropy_step).to(entropy)
+        beta = self.entropy_bound().to(entropy)
         gap = beta - entropy
-        if not control.equality:
+        if not self.entropy_control.equality:
             gap = gap.clamp_min(0.0)
         factor = torch.exp(gap / k)
         factor = (
@@ -382,6 +388,10 @@ class TRPLProjection(TensorDictModuleBase):
     def step(self) -> None:
         """Advance the entropy schedule (no-op without entropy control)."""
         self.projection.step()
+
+    def entropy_bound(self) -> Tensor | None:
+        r""":math:`\beta_t` now, or ``None`` (see :meth:`GaussianProjection.entropy_bound`)."""
+        return self.projection.entropy_bound()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [key for key in self.in_keys if key not in tensordict.keys(True)]

@@ -193,8 +193,9 @@ class VLearnLoss(LossModule):
     Returns:
         :meth:`forward` returns a batch-less TensorDict with ``loss_critic``,
         ``loss_actor``, ``loss_trust_region`` (and ``loss_entropy``), and the detached
-        diagnostics listed in :attr:`out_keys`. It writes the per-sample ``td_error``
-        into the input batch.
+        diagnostics listed in :attr:`out_keys` (``entropy_bound_active``, the share of
+        states the projection's entropy control holds at its bound, only with entropy
+        control). It writes the per-sample ``td_error`` into the input batch.
 
     Raises:
         TypeError: if the actor is not a ProbabilisticActor over a supported Gaussian.
@@ -385,6 +386,9 @@ class VLearnLoss(LossModule):
             compare_against=list(actor_network.parameters()),
         )
         self.projection = projection
+        self._controls_entropy = (
+            projection is not None and projection.entropy_bound() is not None
+        )
         self.num_value_nets = num_value_nets
         self._critic_target = _TARGETS[critic_loss]
         self.critic_loss_type = critic_loss
@@ -478,7 +482,8 @@ class VLearnLoss(LossModule):
         if self._out_keys is None:
             losses = ["loss_critic", "loss_actor", "loss_trust_region"]
             losses += ["loss_entropy"] if self._use_entropy else []
-            self._out_keys = losses + list(_DIAGNOSTICS)
+            entropy_bound = ["entropy_bound_active"] if self._controls_entropy else []
+            self._out_keys = losses + list(_DIAGNOSTICS) + entropy_bound
         return self._out_keys
 
     @out_keys.setter
@@ -808,6 +813,7 @@ class VLearnLoss(LossModule):
         log_prob = policy.get(keys.proj_log_prob)
         weight, advantage = critic_meta["importance_weight"], actor_meta["advantage"]
         behaviour = tensordict.get(keys.behaviour_log_prob)
+        entropy = gaussian_entropy(proj_scale, cov_type)
         out = {
             "importance_weight_mean": weight.mean(),
             "importance_weight_max": weight.max(),
@@ -819,7 +825,7 @@ class VLearnLoss(LossModule):
             "kl_current_projected": sum(
                 gaussian_kl(loc, scale, proj_loc, proj_scale, cov_type)
             ).mean(),
-            "entropy": gaussian_entropy(proj_scale, cov_type).mean(),
+            "entropy": entropy.mean(),
         }
         # How often each bound binds: the share of states the projection moved.
         projection = self.projection
@@ -833,6 +839,12 @@ class VLearnLoss(LossModule):
             )
             out["mean_bound_active"] = (mean_d > projection.mean_bound).float().mean()
             out["cov_bound_active"] = (cov_d > projection.cov_bound).float().mean()
+            if self._controls_entropy:
+                # Where the control binds it leaves H(π̃) at β_t (up to rounding), above
+                # it elsewhere; with equality=True every state is at it.
+                beta = projection.entropy_bound().to(entropy)
+                at_bound = entropy <= beta + 1e-4 * beta.abs().clamp_min(1.0)
+                out["entropy_bound_active"] = at_bound.float().mean()
         return out | {
             "value_mean": values["value"].mean(),
             # ensemble disagreement: what a min over the ensemble subtracts, per step
