@@ -386,9 +386,6 @@ class VLearnLoss(LossModule):
             compare_against=list(actor_network.parameters()),
         )
         self.projection = projection
-        self._controls_entropy = (
-            projection is not None and projection.entropy_bound() is not None
-        )
         self.num_value_nets = num_value_nets
         self._critic_target = _TARGETS[critic_loss]
         self.critic_loss_type = critic_loss
@@ -482,7 +479,11 @@ class VLearnLoss(LossModule):
         if self._out_keys is None:
             losses = ["loss_critic", "loss_actor", "loss_trust_region"]
             losses += ["loss_entropy"] if self._use_entropy else []
-            entropy_bound = ["entropy_bound_active"] if self._controls_entropy else []
+            controls_entropy = (
+                self.projection is not None
+                and self.projection.entropy_bound() is not None
+            )
+            entropy_bound = ["entropy_bound_active"] if controls_entropy else []
             self._out_keys = losses + list(_DIAGNOSTICS) + entropy_bound
         return self._out_keys
 
@@ -839,10 +840,11 @@ class VLearnLoss(LossModule):
             )
             out["mean_bound_active"] = (mean_d > projection.mean_bound).float().mean()
             out["cov_bound_active"] = (cov_d > projection.cov_bound).float().mean()
-            if self._controls_entropy:
+            beta = projection.entropy_bound()
+            if beta is not None:
                 # Where the control binds it leaves H(π̃) at β_t (up to rounding), above
                 # it elsewhere; with equality=True every state is at it.
-                beta = projection.entropy_bound().to(entropy)
+                beta = beta.to(entropy)
                 at_bound = entropy <= beta + 1e-4 * beta.abs().clamp_min(1.0)
                 out["entropy_bound_active"] = at_bound.float().mean()
         return out | {
