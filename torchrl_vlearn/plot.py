@@ -57,6 +57,7 @@ import yaml
 from torchrl_vlearn.published import SOURCE as PUBLISHED_SOURCE, published_points
 
 __all__ = [
+    "aligned_returns",
     "bootstrap_ci",
     "draw_published",
     "find_runs",
@@ -199,9 +200,10 @@ def train_minutes(run_dir: str | Path, frames: np.ndarray) -> np.ndarray | None:
 def load_runs(
     paths: list[str], max_frames: int | None = None
 ) -> dict[tuple[str, str], list[dict]]:
-    """``{(task, method): [{"frames", "returns", "minutes", "seed", ...}, ...]}``, the
-    evaluations up to ``max_frames`` (all when ``None``); ``minutes`` is
-    :func:`train_minutes` at those frames (``None`` when the run logged no times)."""
+    """``{(task, method): [{"frames", "returns", "minutes", "seed", "config", ...}, ...]}``,
+    the evaluations up to ``max_frames`` (all when ``None``); ``minutes`` is
+    :func:`train_minutes` at those frames (``None`` when the run logged no times) and
+    ``config`` the run's ``config.yaml``."""
     groups = defaultdict(list)
     for run_dir, cfg in find_runs(paths):
         with open(run_dir / "eval.csv") as f:
@@ -224,14 +226,17 @@ def load_runs(
                 "seed": cfg["seed"],
                 "action_repeat": cfg["env"]["action_repeat"],
                 "dir": str(run_dir),
+                "config": cfg,
             }
         )
     return dict(groups)
 
 
-def _aligned(runs: list[dict], x: str = "frames") -> tuple[np.ndarray, np.ndarray]:
-    """Every run interpolated on the evaluation points (``x``: ``"frames"`` or
-    ``"minutes"``) up to the shortest run's end."""
+def aligned_returns(
+    runs: list[dict], x: str = "frames"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(grid, returns)``: every run of :func:`load_runs` interpolated on the evaluation
+    points (``x``: ``"frames"`` or ``"minutes"``) up to the shortest run's end."""
     end = min(r[x][-1] for r in runs)
     grid = np.unique(np.concatenate([r[x] for r in runs]))
     grid = grid[grid <= end]
@@ -251,7 +256,7 @@ def _table(groups, reps: int, seed: int) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for (task, method), runs in sorted(groups.items()):
-        grid, scores = _aligned(runs)
+        grid, scores = aligned_returns(runs)
         final, average = scores[:, -1], scores.mean(axis=1)
         low, high = bootstrap_ci([final], reps=reps, seed=seed)
         avg_low, avg_high = bootstrap_ci([average], reps=reps, seed=seed)
@@ -330,7 +335,7 @@ def _comparison(groups, method: str, baseline: str, reps: int, seed: int) -> str
     scores = {"final": ([], []), "average": ([], [])}
     for task in tasks:
         ours, theirs = groups[(task, method)], groups[(task, baseline)]
-        grid, curves = _aligned(ours + theirs)
+        grid, curves = aligned_returns(ours + theirs)
         row = []
         for kind, per_run in (("final", curves[:, -1]), ("average", curves.mean(1))):
             a, b = per_run[: len(ours)], per_run[len(ours) :]
@@ -492,7 +497,7 @@ def main(argv: list[str] | None = None) -> str:
         for (t, method), runs in sorted(groups.items()):
             if t != task:
                 continue
-            grid, scores = _aligned(runs, x)
+            grid, scores = aligned_returns(runs, x)
             low, high = bootstrap_ci([scores], reps=args.reps, seed=args.seed)
             colour = colours[method]
             ax.plot(grid, iqm(scores), color=colour, label=f"{method} (n={len(runs)})")
