@@ -66,6 +66,8 @@ __all__ = [
     "main",
     "method_label",
     "probability_of_improvement",
+    "run_arguments",
+    "save_figure_and_table",
     "train_minutes",
 ]
 
@@ -414,14 +416,16 @@ def draw_published(ax, task: str, max_frames: int) -> list[str]:
     return list(points)
 
 
-def main(argv: list[str] | None = None) -> str:
+def run_arguments(module: str, doc: str, out: str) -> argparse.ArgumentParser:
+    """The command line this module and :mod:`torchrl_vlearn.plot_sweep` share: the run
+    directories, the figure and table paths, the bootstrap and the frame budget."""
     parser = argparse.ArgumentParser(
-        prog="python -m torchrl_vlearn.plot", description=__doc__.split("\n")[0]
+        prog=f"python -m {module}", description=doc.split("\n")[0]
     )
     parser.add_argument(
         "runs", nargs="+", help="run directories (or folders holding them)"
     )
-    parser.add_argument("--out", default="results/curves.png", help="PNG path")
+    parser.add_argument("--out", default=out, help="PNG path")
     parser.add_argument(
         "--table", default=None, help="markdown path; defaults to --out with .md"
     )
@@ -433,6 +437,11 @@ def main(argv: list[str] | None = None) -> str:
         default=None,
         help="use only the evaluations up to this many frames (compare at equal frames)",
     )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> str:
+    parser = run_arguments("torchrl_vlearn.plot", __doc__, "results/curves.png")
     parser.add_argument(
         "--x-axis",
         choices=("frames", "time"),
@@ -518,14 +527,22 @@ def main(argv: list[str] | None = None) -> str:
         if x == "frames":
             ax.xaxis.set_major_formatter(lambda v, _: f"{v / 1000:g}k")
         ax.legend(fontsize="small" if len(methods) > 6 else None)
-    out = Path(args.out)
-    command = save_figure(fig, out, "torchrl_vlearn.plot", argv, width=85)
-
-    table = f"Made by `{command}`.\n\n{_table(groups, args.reps, args.seed)}\n"
+    body = f"{_table(groups, args.reps, args.seed)}\n"
     if drew_published:
-        table += f"\nPublished points (mean ± std over seeds): {PUBLISHED_SOURCE}.\n"
+        body += f"\nPublished points (mean ± std over seeds): {PUBLISHED_SOURCE}.\n"
     for comparison in comparisons:
-        table += f"\n{comparison}\n"
+        body += f"\n{comparison}\n"
+    return save_figure_and_table(fig, body, args, "torchrl_vlearn.plot", argv)
+
+
+def save_figure_and_table(
+    fig, body: str, args: argparse.Namespace, module: str, argv: list[str] | None
+) -> str:
+    """Save ``fig`` to ``args.out`` and the markdown ``body``, headed by the command that
+    made both, to ``args.table`` (``--out`` with ``.md`` when unset); print and return it."""
+    out = Path(args.out)
+    command = save_figure(fig, out, module, argv, width=85)
+    table = f"Made by `{command}`.\n\n{body}"
     table_path = Path(args.table) if args.table else out.with_suffix(".md")
     table_path.write_text(table)
     print(table)

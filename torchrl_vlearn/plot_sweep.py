@@ -22,10 +22,8 @@ that the reader can check that those runs ran the option's default.
 
 from __future__ import annotations
 
-import argparse
 from collections import defaultdict
 from numbers import Real
-from pathlib import Path
 
 import numpy as np
 
@@ -34,7 +32,8 @@ from torchrl_vlearn.plot import (
     bootstrap_ci,
     iqm,
     load_runs,
-    save_figure,
+    run_arguments,
+    save_figure_and_table,
 )
 
 __all__ = ["config_value", "differing_keys", "main", "sweep_groups"]
@@ -224,13 +223,7 @@ def _draw(ax, task: str, key: str, rows: list[dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_vlearn.plot_sweep",
-        description=__doc__.split("\n")[0],
-    )
-    parser.add_argument(
-        "runs", nargs="+", help="run directories (or folders holding them)"
-    )
+    parser = run_arguments("torchrl_vlearn.plot_sweep", __doc__, "results/sweep.png")
     parser.add_argument(
         "--key", required=True, help="dotted config key the runs sweep, e.g. loss.tau"
     )
@@ -240,18 +233,6 @@ def main(argv: list[str] | None = None) -> str:
         default=[],
         metavar="KEY",
         help="a config key (or section) that may differ too (repeatable)",
-    )
-    parser.add_argument("--out", default="results/sweep.png", help="PNG path")
-    parser.add_argument(
-        "--table", default=None, help="markdown path; defaults to --out with .md"
-    )
-    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
-    parser.add_argument("--seed", type=int, default=0, help="bootstrap RNG seed")
-    parser.add_argument(
-        "--max-frames",
-        type=int,
-        default=None,
-        help="use only the evaluations up to this many frames",
     )
     args = parser.parse_args(argv)
 
@@ -271,14 +252,8 @@ def main(argv: list[str] | None = None) -> str:
     )
     for ax, (task, rows) in zip(axes.flat, summaries.items()):
         _draw(ax, task, args.key, rows)
-    out = Path(args.out)
-    command = save_figure(fig, out, "torchrl_vlearn.plot_sweep", argv, width=85)
-    table = f"Made by `{command}`.\n\n{_table(args.key, summaries, partial)}\n"
-    table_path = Path(args.table) if args.table else out.with_suffix(".md")
-    table_path.write_text(table)
-    print(table)
-    print(f"Figure: {out}\nTable: {table_path}")
-    return table
+    body = f"{_table(args.key, summaries, partial)}\n"
+    return save_figure_and_table(fig, body, args, "torchrl_vlearn.plot_sweep", argv)
 
 
 if __name__ == "__main__":
