@@ -122,10 +122,13 @@ def sweep_groups(
     return {t: dict(v) for t, v in sorted(by_task.items())}, partial
 
 
+def _numeric(values) -> bool:
+    """Whether the swept values are numbers (an axis), not labels (categories)."""
+    return all(isinstance(v, Real) and not isinstance(v, bool) for v in values)
+
+
 def _ordered(values) -> list:
-    if all(isinstance(v, Real) and not isinstance(v, bool) for v in values):
-        return sorted(values)
-    return sorted(values, key=repr)
+    return sorted(values) if _numeric(values) else sorted(values, key=repr)
 
 
 def _summaries(values: dict[object, list[dict]], reps: int, seed: int) -> list[dict]:
@@ -181,9 +184,7 @@ def _table(key: str, summaries: dict[str, list[dict]], partial) -> str:
 
 
 def _draw(ax, task: str, key: str, rows: list[dict]) -> None:
-    numeric = all(
-        isinstance(r["value"], Real) and not isinstance(r["value"], bool) for r in rows
-    )
+    numeric = _numeric([r["value"] for r in rows])
     xs = np.array([r["value"] if numeric else i for i, r in enumerate(rows)], float)
     span = (xs.max() - xs.min()) or 1.0
     for name, label, marker, colour, dodge in (
