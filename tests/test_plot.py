@@ -233,6 +233,30 @@ class TestPlot:
         assert "| cartpole-swingup | 4 vs 4 | 2000 | 1.00 [1.00, 1.00] |" in table
         assert "| all 1 tasks | | | 1.00 [1.00, 1.00] |" in table
 
+    def test_compare_counts_the_same_seed_finals_that_are_better(self, tmp_path):
+        from torchrl_vlearn import plot
+
+        self.write_runs(tmp_path)  # seed s of Vlearn ends 50 above seed s of V-trace
+        table = plot.main(
+            [str(tmp_path), "--out", str(tmp_path / "c.png"), "--reps", "100"]
+            + ["--compare", "vlearn", "vlearn-vtrace"]
+            + ["--compare", "vlearn-vtrace", "vlearn"]
+        )
+        first, second = table.split("P(vlearn-vtrace > vlearn)")
+        assert first.rstrip().endswith("| 4 of 4 |")
+        assert "| 0 of 4 |" in second and "| 4 of 4 |" not in second
+
+    def test_same_seed_wins_pairs_by_seed_and_leaves_out_a_seed_run_twice(self):
+        from torchrl_vlearn.plot import same_seed_wins
+
+        ours = [{"seed": 2}, {"seed": 0}, {"seed": 1}, {"seed": 1}]
+        theirs = [{"seed": 0}, {"seed": 1}, {"seed": 2}, {"seed": 3}]
+        # seed 0: 5 > 4; seed 2: 1 < 3; seed 1 is run twice on our side; 3 only theirs
+        ours_final, theirs_final = [1.0, 5.0, 9.0, 9.0], [4.0, 0.0, 3.0, 0.0]
+        assert same_seed_wins(ours, theirs, ours_final, theirs_final) == (1, 2)
+        # a tie is not a win
+        assert same_seed_wins([{"seed": 0}], [{"seed": 0}], [2.0], [2.0]) == (0, 1)
+
     def test_compare_is_repeatable(self, tmp_path):
         from torchrl_vlearn import plot
 

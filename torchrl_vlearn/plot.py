@@ -15,7 +15,8 @@ final evaluation: the measure to compare single-seed sweep points by) and the tr
 to the last frame. ``--max-frames`` cuts every run at one frame budget, so longer runs compare
 with shorter ones at equal frames; ``--x-axis time`` plots the returns against training
 wall-clock minutes instead of frames (returns per hour, not per frame). ``--compare A B`` (repeatable)
-adds rliable's probability of improvement P(A > B) per task and over the tasks both ran.
+adds rliable's probability of improvement P(A > B) per task and over the tasks both ran,
+and how many of the seeds both ran end with A's final above B's.
 ``--published`` draws the published SAC numbers of :mod:`torchrl_vlearn.published` at equal
 frames on the tasks whose runs use their action repeat, 2.
 
@@ -317,9 +318,26 @@ def probability_of_improvement(
     return float(estimate), float(low), float(high)
 
 
+def same_seed_wins(
+    ours: list[dict], theirs: list[dict], ours_final, theirs_final
+) -> tuple[int, int]:
+    """``(wins, pairs)``: of the seeds that each side ran exactly once, how many ended with
+    ``ours`` strictly above ``theirs`` (a seed run twice on one side, e.g. recorded and
+    rerun, has no single partner and is left out)."""
+
+    def by_seed(runs, finals):
+        seeds = [r["seed"] for r in runs]
+        return {s: f for s, f in zip(seeds, finals) if seeds.count(s) == 1}
+
+    a, b = by_seed(ours, ours_final), by_seed(theirs, theirs_final)
+    shared = sorted(set(a) & set(b))
+    return sum(bool(a[s] > b[s]) for s in shared), len(shared)
+
+
 def _comparison(groups, method: str, baseline: str, reps: int, seed: int) -> str:
     """Markdown: P(method > baseline) per task and over the tasks both ran, each task's
-    runs cut at the frames all of them reached."""
+    runs cut at the frames all of them reached, and how many same-seed finals are
+    better."""
     tasks = sorted(t for t, m in groups if m == method and (t, baseline) in groups)
     if not tasks:
         methods = sorted({m for _, m in groups})
@@ -331,10 +349,12 @@ def _comparison(groups, method: str, baseline: str, reps: int, seed: int) -> str
         f"P({method} > {baseline}): the chance that a run of the first beats a run of "
         "the second (0.5: no difference), 95% stratified-bootstrap CI.",
         "",
-        "| task | runs | frames | by final return | by mean over evaluations |",
-        "|---|---|---|---|---|",
+        "| task | runs | frames | by final return | by mean over evaluations "
+        "| same-seed finals better |",
+        "|---|---|---|---|---|---|",
     ]
     scores = {"final": ([], []), "average": ([], [])}
+    total_wins = total_pairs = 0
     for task in tasks:
         ours, theirs = groups[(task, method)], groups[(task, baseline)]
         grid, curves = aligned_returns(ours + theirs)
@@ -345,9 +365,13 @@ def _comparison(groups, method: str, baseline: str, reps: int, seed: int) -> str
             scores[kind][1].append(b)
             est, low, high = probability_of_improvement([a], [b], reps=reps, seed=seed)
             row.append(f"{est:.2f} [{low:.2f}, {high:.2f}]")
+        wins, pairs = same_seed_wins(
+            ours, theirs, curves[: len(ours), -1], curves[len(ours) :, -1]
+        )
+        total_wins, total_pairs = total_wins + wins, total_pairs + pairs
         lines.append(
             f"| {task} | {len(ours)} vs {len(theirs)} | {int(grid[-1])} | "
-            f"{row[0]} | {row[1]} |"
+            f"{row[0]} | {row[1]} | {wins} of {pairs} |"
         )
     overall = [
         "{:.2f} [{:.2f}, {:.2f}]".format(
@@ -355,7 +379,10 @@ def _comparison(groups, method: str, baseline: str, reps: int, seed: int) -> str
         )
         for kind in ("final", "average")
     ]
-    lines.append(f"| all {len(tasks)} tasks | | | {overall[0]} | {overall[1]} |")
+    lines.append(
+        f"| all {len(tasks)} tasks | | | {overall[0]} | {overall[1]} "
+        f"| {total_wins} of {total_pairs} |"
+    )
     return "\n".join(lines)
 
 
