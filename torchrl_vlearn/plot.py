@@ -68,6 +68,7 @@ __all__ = [
     "method_label",
     "probability_of_improvement",
     "run_arguments",
+    "same_seed_wins",
     "save_figure_and_table",
     "train_minutes",
 ]
@@ -358,15 +359,15 @@ def _comparison(groups, method: str, baseline: str, reps: int, seed: int) -> str
     for task in tasks:
         ours, theirs = groups[(task, method)], groups[(task, baseline)]
         grid, curves = aligned_returns(ours + theirs)
-        row = []
-        for kind, per_run in (("final", curves[:, -1]), ("average", curves.mean(1))):
+        row, finals = [], curves[:, -1]
+        for kind, per_run in (("final", finals), ("average", curves.mean(1))):
             a, b = per_run[: len(ours)], per_run[len(ours) :]
             scores[kind][0].append(a)
             scores[kind][1].append(b)
             est, low, high = probability_of_improvement([a], [b], reps=reps, seed=seed)
             row.append(f"{est:.2f} [{low:.2f}, {high:.2f}]")
         wins, pairs = same_seed_wins(
-            ours, theirs, curves[: len(ours), -1], curves[len(ours) :, -1]
+            ours, theirs, finals[: len(ours)], finals[len(ours) :]
         )
         total_wins, total_pairs = total_wins + wins, total_pairs + pairs
         lines.append(
