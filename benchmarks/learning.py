@@ -13,7 +13,9 @@ a markdown table)::
 ``--archive docs/data/learning_runs`` also copies each finished run's config, evaluations
 and scalars to ``docs/data/learning_runs/<results directory name>/<run>/`` (a few hundred
 kB, without checkpoints or videos), where they can be committed: a results directory is not
-in the repository and has been lost with the machine before.
+in the repository and has been lost with the machine before. While a run goes, its archive
+is refreshed every ``--archive-every`` seconds and marked ``PARTIAL`` (so is a failed run's),
+so that the curve so far can be committed too; the plot warns about such runs.
 
 Defaults are the issue's set: cheetah-run, humanoid-stand, dog-stand at action repeat 2,
 200k frames, 3 seeds of Vlearn and SAC, V-trace on dog-stand. Any further arguments after
@@ -37,6 +39,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+PARTIAL = "PARTIAL"  # marks an archived run that had not finished
 FAST_PRESET = Path(__file__).resolve().parents[1] / "recipes/vlearn/preset/fast.yaml"
 
 
@@ -100,8 +103,10 @@ def run_one(job, args, overrides) -> str:
     algo, task, seed = job
     run_dir = args.results / f"{args.label or algo}_{task}_s{seed}"
     if (run_dir / "DONE").exists():
-        if args.archive and not archived_path(run_dir, args.archive).exists():
-            archive_run(run_dir, args.archive)  # finished before --archive was given
+        archived = archived_path(run_dir, args.archive) if args.archive else None
+        if archived and (not archived.exists() or (archived / PARTIAL).exists()):
+            # finished before --archive was given, or after its last partial copy
+            archive_run(run_dir, args.archive)
         return f"skip {run_dir.name} (done)"
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = run_command(algo, task, seed, run_dir, args, overrides)
@@ -109,12 +114,23 @@ def run_one(job, args, overrides) -> str:
     with open(run_dir / "stdout.log", "a") as log:
         log.write(f"$ {' '.join(cmd)}\n")
         log.flush()
-        code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
+        process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        while True:
+            try:
+                code = process.wait(timeout=args.archive_every)
+                break
+            except subprocess.TimeoutExpired:
+                # A run longer than the session that started it has been lost with its
+                # machine, results directory and all: keep its curve so far committable.
+                if args.archive and (run_dir / "eval.csv").exists():
+                    archive_run(run_dir, args.archive, partial=True)
     if code == 0:
         (run_dir / "DONE").write_text(f"{time.time() - start:.0f} s\n")
         if args.archive:
             archive_run(run_dir, args.archive)
         return f"done {run_dir.name} in {time.time() - start:.0f} s"
+    if args.archive and (run_dir / "eval.csv").exists():
+        archive_run(run_dir, args.archive, partial=True)
     return f"FAILED {run_dir.name} (exit {code}; see {run_dir / 'stdout.log'})"
 
 
@@ -125,12 +141,13 @@ def archived_path(run_dir: Path, archive: Path) -> Path:
     return archive / run_dir.parent.name / run_dir.name
 
 
-def archive_run(run_dir: Path, archive: Path) -> Path:
+def archive_run(run_dir: Path, archive: Path, partial: bool = False) -> Path:
     """Copy what the plot and diagnostics commands read (``config.yaml``, ``eval.csv``,
     ``scalars/``) and what the run was made with (``versions.yaml``, absent in runs made
     before it was written) to :func:`archived_path`: a few hundred kB that can be
     committed, where the run directory itself (checkpoints with the replay buffer,
-    videos) cannot."""
+    videos) cannot. ``partial``: the run has not finished; a ``PARTIAL`` file says so
+    (the plot warns about such runs), and the finished run's archive replaces it."""
     target = archived_path(run_dir, archive)
     if target.exists():
         shutil.rmtree(target)
@@ -140,7 +157,13 @@ def archive_run(run_dir: Path, archive: Path) -> Path:
     for name in ("versions.yaml", "versions_resume.yaml"):
         if (run_dir / name).exists():
             shutil.copy2(run_dir / name, target / name)
-    shutil.copytree(run_dir / "scalars", target / "scalars")
+    if (run_dir / "scalars").exists():  # a partial run may not have logged yet
+        shutil.copytree(run_dir / "scalars", target / "scalars")
+    if partial:
+        (target / PARTIAL).write_text(
+            "unfinished: copied while the run was going (or after it failed); "
+            f"see {run_dir / 'stdout.log'}\n"
+        )
     return target
 
 
@@ -179,6 +202,13 @@ def main():
         default=None,
         help="copy each finished run's config, evaluations and scalars (no checkpoints, "
         "no videos) into this directory, e.g. docs/data/learning_runs, to commit them",
+    )
+    parser.add_argument(
+        "--archive-every",
+        type=float,
+        default=600.0,
+        help="seconds between copies of a running run's results so far into --archive "
+        "(marked PARTIAL), so that a curve outlives a machine lost mid-run",
     )
     parser.add_argument(
         "--jobs", type=int, default=1, help="runs at a time (each uses num_threads)"

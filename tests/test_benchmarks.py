@@ -11,6 +11,7 @@ import re
 import shutil
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -334,3 +335,76 @@ def test_the_documented_run_archive_is_not_git_ignored():
         ["git", "check-ignore", "-q", probe], cwd=ROOT, capture_output=True
     )
     assert ignored.returncode == 1, f"{probe} is git-ignored: {ignored.stdout!r}"
+
+
+def _fake_run_command(script: str):
+    """A ``run_command`` stand-in that runs ``script`` (python) in the run directory."""
+
+    def run_command(algo, task, seed, run_dir, args, overrides):
+        return [sys.executable, "-c", script, str(run_dir)]
+
+    return run_command
+
+
+def test_a_running_run_is_archived_as_partial_and_its_failure_keeps_the_curve(
+    tmp_path, monkeypatch
+):
+    """A run longer than its session is lost with the machine: while it goes, and after
+    it fails, its curve so far is copied to the archive, marked ``PARTIAL``."""
+    learning = import_benchmark("learning")
+    script = textwrap.dedent(
+        """
+        import sys, time
+        from pathlib import Path
+        run_dir = Path(sys.argv[1])
+        (run_dir / "config.yaml").write_text(
+            "seed: 0\\nalgorithm: vlearn\\nenv: {name: dog-stand, action_repeat: 2}\\n"
+        )
+        (run_dir / "eval.csv").write_text("frames,return_mean\\n1000,1.0\\n")
+        time.sleep(1.5)  # long enough for a partial copy at --archive-every 0.2
+        copy = run_dir.parents[1] / "archive" / run_dir.parent.name / run_dir.name
+        (run_dir / "seen").write_text(str((copy / "PARTIAL").exists()))
+        (run_dir / "eval.csv").write_text("frames,return_mean\\n1000,1.0\\n2000,2.0\\n")
+        sys.exit(3)
+        """
+    )
+    monkeypatch.setattr(learning, "run_command", _fake_run_command(script))
+    args = learning.argparse.Namespace(
+        results=tmp_path / "results",
+        label=None,
+        archive=tmp_path / "archive",
+        archive_every=0.2,
+    )
+    message = learning.run_one(("vlearn", "dog-stand", 0), args, [])
+    assert message.startswith("FAILED vlearn_dog-stand_s0 (exit 3")
+    seen = tmp_path / "results" / "vlearn_dog-stand_s0" / "seen"
+    assert seen.read_text() == "True"  # the copy made while it ran
+    archived = tmp_path / "archive" / "results" / "vlearn_dog-stand_s0"
+    assert (archived / learning.PARTIAL).exists()
+    assert archived.joinpath("eval.csv").read_text().endswith("2000,2.0\n")
+    with pytest.warns(UserWarning, match="unfinished run.*stop at 2000 frames"):
+        plot.load_runs([str(archived)])
+
+
+def test_a_finished_run_replaces_its_partial_archive(tmp_path, monkeypatch):
+    """The copy made while a run went is replaced, ``PARTIAL`` and all, once it
+    finishes, also when it finished in an earlier call (skipped as done)."""
+    learning = import_benchmark("learning")
+    run_dir = tmp_path / "results" / "vlearn_dog-stand_s0"
+    (run_dir / "scalars").mkdir(parents=True)
+    (run_dir / "config.yaml").write_text("seed: 0\n")
+    (run_dir / "eval.csv").write_text("frames,return_mean\n1000,1.0\n")
+    archive = tmp_path / "archive"
+    learning.archive_run(run_dir, archive, partial=True)
+    (run_dir / "DONE").write_text("1 s\n")
+    args = learning.argparse.Namespace(
+        results=tmp_path / "results", label=None, archive=archive, archive_every=0.2
+    )
+    assert learning.run_one(("vlearn", "dog-stand", 0), args, []).startswith("skip")
+    assert not (archive / "results" / run_dir.name / learning.PARTIAL).exists()
+    script = "import sys; sys.exit(0)"  # a run that finishes at once
+    monkeypatch.setattr(learning, "run_command", _fake_run_command(script))
+    (run_dir / "DONE").unlink()
+    learning.archive_run(run_dir, archive, partial=True)
+    assert learning.run_one(("vlearn", "dog-stand", 0), args, []).startswith("done")
+    assert not (archive / "results" / run_dir.name / learning.PARTIAL).exists()

@@ -49,6 +49,7 @@ import itertools
 import shlex
 import sys
 import textwrap
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -221,6 +222,13 @@ def load_runs(
             raise ValueError(
                 f"{run_dir}: no evaluation at or below --max-frames={max_frames} "
                 f"(its first is at {min(by_frame)} frames); raise --max-frames."
+            )
+        if (run_dir / "PARTIAL").exists():
+            warnings.warn(
+                f"{run_dir} is an unfinished run (archived while it was going, see its "
+                f"PARTIAL file): its evaluations stop at {frames[-1]} frames, and the "
+                "others of its group are cut there.",
+                stacklevel=2,
             )
         groups[(cfg["env"]["name"], _label(cfg))].append(
             {
