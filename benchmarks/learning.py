@@ -43,15 +43,23 @@ PARTIAL = "PARTIAL"  # marks an archived run that had not finished
 FAST_PRESET = Path(__file__).resolve().parents[1] / "recipes/vlearn/preset/fast.yaml"
 
 
+# Keys of preset=fast's network section that choose Vlearn's policy distribution, not the
+# network: SAC keeps its own (its entropy temperature sets its std), so that SAC with fast's
+# network stays the network comparison its runs since 2026-12-17 were made as.
+POLICY_CHOICES = ("state_dependent_std",)
+
+
 def fast_network_overrides() -> list[str]:
-    """The ``network`` section of Vlearn's ``preset=fast`` as hydra overrides, so that
-    SAC can be run with the same network improvements (a fair comparison)."""
+    """The ``network`` section of Vlearn's ``preset=fast``, less its
+    :data:`POLICY_CHOICES`, as hydra overrides, so that SAC can be run with the same
+    network improvements (a fair comparison)."""
     from omegaconf import OmegaConf
 
     network = OmegaConf.load(FAST_PRESET).network
     return [
         f"network.{k}={list(v) if OmegaConf.is_list(v) else v}".replace(" ", "")
         for k, v in network.items()
+        if k not in POLICY_CHOICES
     ]
 
 

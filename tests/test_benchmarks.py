@@ -177,7 +177,11 @@ def test_learning_driver_labels_ablations_and_shares_the_fast_network_with_sac(
         o.split("=", 1) for o in learning.ALGORITHMS["sac-fastnet"][1] if "=" in o
     )
     for key, value in fast["network"].items():
-        assert yaml.safe_load(sac_overrides[f"network.{key}"]) == value, key
+        if key in learning.POLICY_CHOICES:  # Vlearn's policy, not the shared network
+            assert f"network.{key}" not in sac_overrides, key
+        else:
+            assert yaml.safe_load(sac_overrides[f"network.{key}"]) == value, key
+    assert "network.architecture" in sac_overrides
 
     args = learning.argparse.Namespace(
         label="vlearn-ln",

@@ -13,6 +13,12 @@ network:
   architecture: residual
   hidden_sizes: [128]
   residual_expansion: 4
+  # One learned std per action dimension for all states, not an output of the actor.
+  # Added 2026-12-23: ahead of the preset without it on cheetah-run (200k frames), walker-walk
+  # and dog-stand (100k), where it keeps the entropy up and the covariance bound idle
+  # (docs/RESULTS.md, "A state-independent std on ..."). A policy choice, not part of the
+  # network that SAC with fast's network shares (benchmarks/learning.py).
+  state_dependent_std: false
 replay_buffer:
   # Batches of 8-step trajectory slices (32 x 8 = 256 transitions), for critic_lambda.
   slice_len: 8
