@@ -39,7 +39,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-PARTIAL = "PARTIAL"  # marks an archived run that had not finished
+from torchrl_vlearn.plot import PARTIAL_MARKER as PARTIAL
+
 FAST_PRESET = Path(__file__).resolve().parents[1] / "recipes/vlearn/preset/fast.yaml"
 
 
@@ -130,15 +131,13 @@ def run_one(job, args, overrides) -> str:
             except subprocess.TimeoutExpired:
                 # A run longer than the session that started it has been lost with its
                 # machine, results directory and all: keep its curve so far committable.
-                if args.archive and (run_dir / "eval.csv").exists():
-                    archive_run(run_dir, args.archive, partial=True)
+                archive_unfinished(run_dir, args)
     if code == 0:
         (run_dir / "DONE").write_text(f"{time.time() - start:.0f} s\n")
         if args.archive:
             archive_run(run_dir, args.archive)
         return f"done {run_dir.name} in {time.time() - start:.0f} s"
-    if args.archive and (run_dir / "eval.csv").exists():
-        archive_run(run_dir, args.archive, partial=True)
+    archive_unfinished(run_dir, args)
     return f"FAILED {run_dir.name} (exit {code}; see {run_dir / 'stdout.log'})"
 
 
@@ -147,6 +146,12 @@ def archived_path(run_dir: Path, archive: Path) -> Path:
     the name because run names repeat across budgets (``results/learning`` at 100k frames
     and ``results/learning200k`` both hold a ``vlearn-fast_dog-stand_s0``)."""
     return archive / run_dir.parent.name / run_dir.name
+
+
+def archive_unfinished(run_dir: Path, args) -> None:
+    """:func:`archive_run` marked partial, once the run has evaluated at least once."""
+    if args.archive and (run_dir / "eval.csv").exists():
+        archive_run(run_dir, args.archive, partial=True)
 
 
 def archive_run(run_dir: Path, archive: Path, partial: bool = False) -> Path:

@@ -58,6 +58,10 @@ import yaml
 
 from torchrl_vlearn.published import SOURCE as PUBLISHED_SOURCE, published_points
 
+# The file that marks a run directory copied before its run finished
+# (``benchmarks/learning.py --archive``): such a run is read, with a warning.
+PARTIAL_MARKER = "PARTIAL"
+
 __all__ = [
     "aligned_returns",
     "bootstrap_ci",
@@ -223,7 +227,7 @@ def load_runs(
                 f"{run_dir}: no evaluation at or below --max-frames={max_frames} "
                 f"(its first is at {min(by_frame)} frames); raise --max-frames."
             )
-        if (run_dir / "PARTIAL").exists():
+        if (run_dir / PARTIAL_MARKER).exists():
             warnings.warn(
                 f"{run_dir} is an unfinished run (archived while it was going, see its "
                 f"PARTIAL file): its evaluations stop at {frames[-1]} frames, and the "
