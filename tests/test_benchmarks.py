@@ -162,8 +162,31 @@ def test_diagnostics_plot_reads_the_logged_scalars(tmp_path):
     _, std = diagnostics._read(run_dir, "train/advantage_std")
     np.testing.assert_allclose(snr, np.abs(mean) / std)
     out = tmp_path / "diag.png"
-    text = diagnostics.main([str(run_dir), "--out", str(out)])
+    text = diagnostics.main([str(run_dir), "--out", str(out), "--window", "0", "1e9"])
     assert out.stat().st_size > 0 and "ESS / batch" in text
+    # the per-run table names the run and gives the mean over the whole window
+    [row] = [
+        line
+        for line in text.splitlines()
+        if line.startswith("|") and line.split("|")[3].strip() == run_dir.name
+    ]
+    _, ess = found["ESS / batch"]
+    assert f"| {ess.mean():.3g} |" in row
+
+
+def test_diagnostics_window_means_average_only_the_steps_inside_it():
+    from torchrl_vlearn import diagnostics
+
+    frames = np.array([10, 20, 30, 40])
+    found = {
+        "ESS / batch": (frames, np.array([1.0, 2.0, 4.0, 8.0])),
+        "policy entropy": (np.array([10]), np.array([5.0])),
+    }
+    means = diagnostics.window_means(found, 20, 30)
+    # both ends are inside; a panel with no step inside is left out, not NaN
+    assert means == {"ESS / batch": 3.0}
+    with pytest.raises(ValueError, match="START < END"):
+        diagnostics.window_means(found, 30, 20)
 
 
 def test_learning_driver_labels_ablations_and_shares_the_fast_network_with_sac(

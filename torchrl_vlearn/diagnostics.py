@@ -14,6 +14,12 @@ returns on evaluation episodes, its mean value and the ensemble's spread (what a
 the ensemble subtracts at every bootstrap). Per method: the mean over seeds (line) and the range
 (band), smoothed over a few logging steps. A markdown table of each panel's value at
 the start of learning and at the end goes next to the figure.
+
+``--window 80000 100000`` adds a second table: each run's mean of every panel over the logged
+steps in that frame window, one row per run — the numbers a results page quotes per seed::
+
+    python -m torchrl_vlearn.diagnostics docs/data/learning_runs/learning/vlearn-fast-clam-sistd_cheetah-run_s* \
+        --window 80000 100000 --out results/cheetah_diagnostics.png
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ import numpy as np
 
 from torchrl_vlearn.plot import find_runs, method_label, save_figure
 
-__all__ = ["PANELS", "main", "read_diagnostics"]
+__all__ = ["PANELS", "main", "read_diagnostics", "window_means"]
 
 # panel title -> (scalar file(s) under scalars/, how to combine them)
 PANELS = {
@@ -75,6 +81,44 @@ def read_diagnostics(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def window_means(
+    diagnostics: dict[str, tuple[np.ndarray, np.ndarray]], start: float, end: float
+) -> dict[str, float]:
+    """Each panel's mean over its logged steps with ``start <= frames <= end``.
+
+    A panel with no step in the window is left out, rather than reported as a NaN.
+    """
+    if not start < end:
+        raise ValueError(f"--window START END needs START < END, got {start:g} {end:g}")
+    means = {}
+    for panel, (frames, values) in diagnostics.items():
+        inside = (frames >= start) & (frames <= end)
+        if inside.any():
+            means[panel] = float(values[inside].mean())
+    return means
+
+
+def _window_table(runs: list[tuple[str, str, str, dict]], start: float, end: float) -> list[str]:
+    """One row per run, one column per panel that any run logged in the window."""
+    rows = [(task, method, name, window_means(d, start, end)) for task, method, name, d in runs]
+    panels = [p for p in PANELS if any(p in means for *_, means in rows)]
+    if not panels:
+        raise ValueError(
+            f"No run logged a diagnostic between {start:g} and {end:g} frames: "
+            "pick a --window inside the runs' training."
+        )
+    table = [
+        f"Mean over frames {start:g}–{end:g}, per run:",
+        "",
+        "| task | method | run | " + " | ".join(panels) + " |",
+        "|---|---|---|" + "---|" * len(panels),
+    ]
+    for task, method, name, means in rows:
+        cells = [f"{means[p]:.3g}" if p in means else "—" for p in panels]
+        table.append(f"| {task} | {method} | {name} | " + " | ".join(cells) + " |")
+    return table
+
+
 def _smooth(values: np.ndarray, window: int) -> np.ndarray:
     if window <= 1 or len(values) < window:
         return values
@@ -90,7 +134,16 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("runs", nargs="+", help="run directories (or folders of them)")
     parser.add_argument("--out", default="results/diagnostics.png", help="PNG path")
     parser.add_argument("--smooth", type=int, default=5, help="moving-average window")
+    parser.add_argument(
+        "--window",
+        nargs=2,
+        type=float,
+        metavar=("START", "END"),
+        help="also tabulate each run's mean of every panel over these frames",
+    )
     args = parser.parse_args(argv)
+    if args.window and not args.window[0] < args.window[1]:
+        parser.error(f"--window START END needs START < END, got {args.window}")
 
     import matplotlib
 
@@ -98,10 +151,12 @@ def main(argv: list[str] | None = None) -> str:
     import matplotlib.pyplot as plt
 
     groups = defaultdict(list)
+    per_run = []
     for run_dir, cfg in find_runs(args.runs):
         diagnostics = read_diagnostics(run_dir)
         if diagnostics:
             groups[(cfg["env"]["name"], method_label(cfg))].append(diagnostics)
+            per_run.append((cfg["env"]["name"], method_label(cfg), run_dir.name, diagnostics))
     if not groups:
         raise FileNotFoundError(
             f"No run under {args.runs} logged Vlearn's diagnostics (scalars/train/ess.csv "
@@ -143,6 +198,8 @@ def main(argv: list[str] | None = None) -> str:
     axes.flat[0].legend(fontsize=7)
     out = Path(args.out)
     command = save_figure(fig, out, "torchrl_vlearn.diagnostics", argv, width=120)
+    if args.window:
+        table += ["", *_window_table(per_run, *args.window)]
     text = f"Made by `{command}`.\n\n" + "\n".join(table) + "\n"
     out.with_suffix(".md").write_text(text)
     print(text)
