@@ -172,6 +172,11 @@ def test_diagnostics_plot_reads_the_logged_scalars(tmp_path):
     ]
     _, ess = found["ESS / batch"]
     assert f"| {ess.mean():.3g} |" in row
+    # a window past the run's training fails before any figure is written
+    late = tmp_path / "late.png"
+    with pytest.raises(ValueError, match="pick a --window"):
+        diagnostics.main([str(run_dir), "--out", str(late), "--window", "1e12", "2e12"])
+    assert not late.exists()
 
 
 def test_diagnostics_window_means_average_only_the_steps_inside_it():

@@ -89,7 +89,7 @@ def window_means(
     A panel with no step in the window is left out, rather than reported as a NaN.
     """
     if not start < end:
-        raise ValueError(f"--window START END needs START < END, got {start:g} {end:g}")
+        raise ValueError(f"a window needs START < END (--window START END), got {start:g} {end:g}")
     means = {}
     for panel, (frames, values) in diagnostics.items():
         inside = (frames >= start) & (frames <= end)
@@ -142,26 +142,27 @@ def main(argv: list[str] | None = None) -> str:
         help="also tabulate each run's mean of every panel over these frames",
     )
     args = parser.parse_args(argv)
-    if args.window and not args.window[0] < args.window[1]:
-        parser.error(f"--window START END needs START < END, got {args.window}")
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = defaultdict(list)
-    per_run = []
+    per_run = []  # (task, method, run name, diagnostics)
     for run_dir, cfg in find_runs(args.runs):
         diagnostics = read_diagnostics(run_dir)
         if diagnostics:
-            groups[(cfg["env"]["name"], method_label(cfg))].append(diagnostics)
             per_run.append((cfg["env"]["name"], method_label(cfg), run_dir.name, diagnostics))
-    if not groups:
+    if not per_run:
         raise FileNotFoundError(
             f"No run under {args.runs} logged Vlearn's diagnostics (scalars/train/ess.csv "
             "and friends): pass Vlearn run directories written with logger.backend=csv."
         )
+    # before any drawing, so that a --window outside the runs fails at once
+    window_table = _window_table(per_run, *args.window) if args.window else []
+    groups = defaultdict(list)
+    for task, method, _, diagnostics in per_run:
+        groups[(task, method)].append(diagnostics)
     # a panel only some runs log (the entropy bound's) is left out when none of these did
     panels = [p for p in PANELS if any(p in r for runs in groups.values() for r in runs)]
     cols = 3
@@ -198,8 +199,8 @@ def main(argv: list[str] | None = None) -> str:
     axes.flat[0].legend(fontsize=7)
     out = Path(args.out)
     command = save_figure(fig, out, "torchrl_vlearn.diagnostics", argv, width=120)
-    if args.window:
-        table += ["", *_window_table(per_run, *args.window)]
+    if window_table:
+        table += ["", *window_table]
     text = f"Made by `{command}`.\n\n" + "\n".join(table) + "\n"
     out.with_suffix(".md").write_text(text)
     print(text)
