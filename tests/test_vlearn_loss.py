@@ -209,6 +209,64 @@ class TestVLearnLoss:
         torch.testing.assert_close(loss.state_values(batch), values)
         torch.testing.assert_close(loss.state_values(batch, combined=True), expected)
 
+    @pytest.mark.parametrize(
+        "pessimism, reference",
+        [(1.0, lambda v: v.min(0).values), (0.0, lambda v: v.mean(0))],
+        ids=["one_is_the_min", "zero_is_the_mean"],
+    )
+    def test_pessimistic_reduction_of_twin_critics_spans_mean_to_min(
+        self, tiny_actor, tiny_critic, pessimism, reference
+    ):
+        loss = make_loss(
+            tiny_actor,
+            tiny_critic,
+            ensemble_reduction="pessimistic",
+            ensemble_pessimism=pessimism,
+        )
+        perturb_(loss.value_network_params, 0.3, seed=4)
+        batch = hand_batch(tiny_actor)
+        values = linear_values(loss.value_network_params, batch["observation"])
+        torch.testing.assert_close(
+            loss.state_values(batch, combined=True), reference(values)
+        )
+
+    def test_pessimistic_reduction_is_mean_less_beta_std_in_target_and_advantage(
+        self, tiny_actor, tiny_critic
+    ):
+        loss = make_loss(
+            tiny_actor,
+            tiny_critic,
+            ensemble_reduction="pessimistic",
+            ensemble_pessimism=0.5,
+        )
+        perturb_(loss.value_network_params, 0.3, seed=4)
+        perturb_(loss.target_value_network_params, 0.3, seed=3)
+        batch = hand_batch(tiny_actor)
+        out = loss(batch)
+
+        def combine(v):
+            # for two members the population std is half their distance
+            return v.mean(0) - 0.5 * (v[0] - v[1]).abs() / 2
+
+        obs, next_obs = batch["observation"], batch["next", "observation"]
+        loc, scale = linear_gaussian(loss.actor_network_params, obs)
+        log_ratio = (
+            normal_log_prob(loc, scale, batch["action"]) - batch["action_log_prob"]
+        )
+        rho = torch.minimum(log_ratio.exp(), torch.tensor(1.0))
+        reward = batch["next", "reward"].squeeze(-1)
+        alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
+        values = linear_values(loss.value_network_params, obs)
+        next_target = linear_values(loss.target_value_network_params, next_obs)
+        y = reward + GAMMA * alive * combine(next_target)
+        expected_critic = (rho * (values - y) ** 2).mean(-1).sum()
+        next_values = linear_values(loss.value_network_params, next_obs)
+        advantage = reward + GAMMA * alive * combine(next_values) - combine(values)
+        torch.testing.assert_close(out["loss_critic"], expected_critic.detach())
+        torch.testing.assert_close(
+            out["loss_actor"], -(rho * advantage).mean().detach()
+        )
+
     def test_vlearn_loss_mean_ensemble_reduction_in_target_and_advantage(
         self, tiny_actor, tiny_critic
     ):
@@ -831,7 +889,20 @@ class TestVLearnLossInputs:
             ({"num_value_nets": 0}, "num_value_nets=0"),
             (
                 {"ensemble_reduction": "max"},
-                r"ensemble_reduction='max'; choose one of \['min', 'mean'\]",
+                r"ensemble_reduction='max'; choose one of "
+                r"\['min', 'mean', 'pessimistic'\]",
+            ),
+            (
+                {"ensemble_reduction": "pessimistic"},
+                r"ensemble_pessimism=None with ensemble_reduction='pessimistic'",
+            ),
+            (
+                {"ensemble_pessimism": 0.5},
+                r"ensemble_pessimism=0.5 with ensemble_reduction='min'",
+            ),
+            (
+                {"ensemble_reduction": "pessimistic", "ensemble_pessimism": math.nan},
+                r"ensemble_pessimism=nan; it must be a finite number",
             ),
             (
                 {"policy_gradient": "reinforce"},
@@ -850,6 +921,9 @@ class TestVLearnLossInputs:
             "reduction",
             "num_value_nets",
             "ensemble_reduction",
+            "pessimism_missing",
+            "pessimism_unused",
+            "pessimism_nan",
             "policy_gradient",
             "dual_clip",
         ],

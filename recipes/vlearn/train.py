@@ -186,6 +186,7 @@ def make_loss_module(
         advantage_lambda=lc.advantage_lambda,
         critic_lambda=lc.critic_lambda,
         ensemble_reduction=lc.ensemble_reduction,
+        ensemble_pessimism=lc.ensemble_pessimism,
         policy_gradient=lc.policy_gradient,
         dual_clip=lc.dual_clip,
         entropy_coef=lc.entropy_coef,

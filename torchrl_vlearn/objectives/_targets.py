@@ -234,8 +234,18 @@ def _ensemble_mean(values: Tensor) -> Tensor:
     return values.mean(0)
 
 
+def _ensemble_pessimistic(values: Tensor, pessimism: float) -> Tensor:
+    # mean - beta * std (population std): for two members std = |V1 - V2| / 2, so beta = 1
+    # is their min and beta = 0 their mean (TOP's form, Moskovitz et al. 2021).
+    return values.mean(0) - pessimism * values.std(0, correction=0)
+
+
 # How the critic ensemble ([N, *batch]) combines into one value for targets and advantage.
-_ENSEMBLE_REDUCTIONS = {"min": _ensemble_min, "mean": _ensemble_mean}
+_ENSEMBLE_REDUCTIONS = {
+    "min": _ensemble_min,
+    "mean": _ensemble_mean,
+    "pessimistic": _ensemble_pessimistic,
+}
 
 # The actor's estimators (VLearnLoss(policy_gradient=...)): differentiate the truncated
 # ratio (SPEC §4), or weight the score by the detached truncated ratio (IMPALA).

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -146,7 +148,12 @@ class VLearnLoss(LossModule):
             ``"mean"``. With small rewards and :math:`\gamma` near 1, the min's downward
             bias compounds through bootstrapping (a fixed point near
             :math:`-\gamma\delta/(1-\gamma)` for a twin spread :math:`\delta`); the mean
-            has no such bias. Defaults to ``"min"``.
+            has no such bias. ``"pessimistic"``: the mean less ``ensemble_pessimism``
+            times the ensemble's (population) standard deviation, which for two critics
+            runs from the mean (0) to the min (1). Defaults to ``"min"``.
+        ensemble_pessimism (float, optional): :math:`\beta` of
+            ``ensemble_reduction="pessimistic"``, :math:`\bar V - \beta\,\sigma_V`; required
+            by it and rejected with any other reduction. Defaults to ``None``.
         policy_gradient (str, optional): the actor's estimator. ``"ratio"`` (SPEC §4)
             differentiates :math:`\rho = \min(\tilde\pi/b, \epsilon_\rho)`, so a
             truncated sample gives no gradient. ``"truncated_score"`` (IMPALA's form) uses
@@ -318,6 +325,7 @@ class VLearnLoss(LossModule):
         advantage_lambda: float = 0.0,
         critic_lambda: float = 0.0,
         ensemble_reduction: str = "min",
+        ensemble_pessimism: float | None = None,
         policy_gradient: str = "ratio",
         dual_clip: float = 3.0,
         entropy_coef: float = 0.0,
@@ -346,6 +354,17 @@ class VLearnLoss(LossModule):
             raise ValueError(
                 f"ensemble_reduction={ensemble_reduction!r}; choose one of "
                 f"{list(_ENSEMBLE_REDUCTIONS)} (SPEC §3 uses 'min')."
+            )
+        if (ensemble_reduction == "pessimistic") != (ensemble_pessimism is not None):
+            raise ValueError(
+                f"ensemble_pessimism={ensemble_pessimism!r} with "
+                f"ensemble_reduction={ensemble_reduction!r}: the pessimism coefficient is "
+                "used by ensemble_reduction='pessimistic' only, and that reduction needs "
+                "one (e.g. ensemble_pessimism=0.5, halfway between the twins' mean and min)."
+            )
+        if ensemble_pessimism is not None and not math.isfinite(ensemble_pessimism):
+            raise ValueError(
+                f"ensemble_pessimism={ensemble_pessimism!r}; it must be a finite number."
             )
         if policy_gradient not in _POLICY_GRADIENTS:
             raise ValueError(
@@ -399,7 +418,12 @@ class VLearnLoss(LossModule):
         self.advantage_lambda = float(advantage_lambda)
         self.critic_lambda = float(critic_lambda)
         self.ensemble_reduction = ensemble_reduction
+        self.ensemble_pessimism = ensemble_pessimism
         self._combine = _ENSEMBLE_REDUCTIONS[ensemble_reduction]
+        if ensemble_pessimism is not None:
+            self._combine = functools.partial(
+                self._combine, pessimism=float(ensemble_pessimism)
+            )
         self.policy_gradient = policy_gradient
         self.dual_clip = float(dual_clip)
         self.loss_function = loss_function
