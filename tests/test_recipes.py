@@ -807,6 +807,15 @@ def test_vlearn_recipe_passes_the_policy_gradient_estimator_to_the_loss(tmp_path
     assert (loss.policy_gradient, loss.dual_clip) == ("dual_clip", 2.5)
 
 
+def test_vlearn_recipe_passes_the_ensemble_reduction_to_the_loss(tmp_path):
+    loss, _ = make_vlearn_loss(
+        tmp_path,
+        "loss.ensemble_reduction=pessimistic",
+        "loss.ensemble_pessimism=0.5",
+    )
+    assert (loss.ensemble_reduction, loss.ensemble_pessimism) == ("pessimistic", 0.5)
+
+
 class TestEntropyControl:
 
     def test_off_by_default(self, tmp_path):
