@@ -230,30 +230,36 @@ class TestVLearnLoss:
             loss.state_values(batch, combined=True), reference(values)
         )
 
-    def test_pessimistic_reduction_is_mean_less_beta_std_in_target_and_advantage(
-        self, tiny_actor, tiny_critic
+    @pytest.mark.parametrize(
+        "kwargs, combine",
+        [
+            (
+                {"ensemble_reduction": "mean", "ratio_clip": 1.5},
+                lambda v: v.mean(0),
+            ),
+            (
+                # for two members the population std is half their distance
+                {"ensemble_reduction": "pessimistic", "ensemble_pessimism": 0.5},
+                lambda v: v.mean(0) - 0.5 * (v[0] - v[1]).abs() / 2,
+            ),
+        ],
+        ids=["mean", "pessimistic_half"],
+    )
+    def test_ensemble_reduction_enters_target_and_advantage(
+        self, tiny_actor, tiny_critic, kwargs, combine
     ):
-        loss = make_loss(
-            tiny_actor,
-            tiny_critic,
-            ensemble_reduction="pessimistic",
-            ensemble_pessimism=0.5,
-        )
+        loss = make_loss(tiny_actor, tiny_critic, **kwargs)
         perturb_(loss.value_network_params, 0.3, seed=4)
         perturb_(loss.target_value_network_params, 0.3, seed=3)
         batch = hand_batch(tiny_actor)
         out = loss(batch)
-
-        def combine(v):
-            # for two members the population std is half their distance
-            return v.mean(0) - 0.5 * (v[0] - v[1]).abs() / 2
 
         obs, next_obs = batch["observation"], batch["next", "observation"]
         loc, scale = linear_gaussian(loss.actor_network_params, obs)
         log_ratio = (
             normal_log_prob(loc, scale, batch["action"]) - batch["action_log_prob"]
         )
-        rho = torch.minimum(log_ratio.exp(), torch.tensor(1.0))
+        rho = torch.minimum(log_ratio.exp(), torch.tensor(loss.ratio_clip))
         reward = batch["next", "reward"].squeeze(-1)
         alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
         values = linear_values(loss.value_network_params, obs)
@@ -262,35 +268,6 @@ class TestVLearnLoss:
         expected_critic = (rho * (values - y) ** 2).mean(-1).sum()
         next_values = linear_values(loss.value_network_params, next_obs)
         advantage = reward + GAMMA * alive * combine(next_values) - combine(values)
-        torch.testing.assert_close(out["loss_critic"], expected_critic.detach())
-        torch.testing.assert_close(
-            out["loss_actor"], -(rho * advantage).mean().detach()
-        )
-
-    def test_vlearn_loss_mean_ensemble_reduction_in_target_and_advantage(
-        self, tiny_actor, tiny_critic
-    ):
-        loss = make_loss(
-            tiny_actor, tiny_critic, ensemble_reduction="mean", ratio_clip=1.5
-        )
-        perturb_(loss.target_value_network_params, 0.3, seed=3)
-        batch = hand_batch(tiny_actor)
-        out = loss(batch)
-
-        obs, next_obs = batch["observation"], batch["next", "observation"]
-        loc, scale = linear_gaussian(loss.actor_network_params, obs)
-        log_ratio = (
-            normal_log_prob(loc, scale, batch["action"]) - batch["action_log_prob"]
-        )
-        rho = torch.minimum(log_ratio.exp(), torch.tensor(1.5))
-        reward = batch["next", "reward"].squeeze(-1)
-        alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
-        values = linear_values(loss.value_network_params, obs)
-        next_target = linear_values(loss.target_value_network_params, next_obs)
-        y = reward + GAMMA * alive * next_target.mean(0)
-        expected_critic = (rho * (values - y) ** 2).mean(-1).sum()
-        next_values = linear_values(loss.value_network_params, next_obs)
-        advantage = reward + GAMMA * alive * next_values.mean(0) - values.mean(0)
         torch.testing.assert_close(out["loss_critic"], expected_critic.detach())
         torch.testing.assert_close(out["advantage_mean"], advantage.mean().detach())
         torch.testing.assert_close(
