@@ -147,10 +147,12 @@ class VLearnLoss(LossModule):
             the targets and the advantage: ``"min"`` (SPEC §3, pessimistic) or
             ``"mean"``. With small rewards and :math:`\gamma` near 1, the min's downward
             bias compounds through bootstrapping (a fixed point near
-            :math:`-\gamma\delta/(1-\gamma)` for a twin spread :math:`\delta`); the mean
-            has no such bias. ``"pessimistic"``: the mean less ``ensemble_pessimism``
-            times the ensemble's (population) standard deviation, which for two critics
-            runs from the mean (0) to the min (1). Defaults to ``"min"``.
+            :math:`-\gamma\delta/(2(1-\gamma))` for a twin spread
+            :math:`\delta = |V_1 - V_2|`, since their min is their mean less
+            :math:`\delta/2`); the mean has no such bias. ``"pessimistic"``: the mean
+            less ``ensemble_pessimism`` times the ensemble's (population) standard
+            deviation, which for two critics runs from the mean (0) to the min (1).
+            Defaults to ``"min"``.
         ensemble_pessimism (float, optional): :math:`\beta` of
             ``ensemble_reduction="pessimistic"``, :math:`\bar V - \beta\,\sigma_V`; required
             by it and rejected with any other reduction. Defaults to ``None``.
