@@ -812,8 +812,18 @@ def test_vlearn_recipe_passes_the_ensemble_reduction_to_the_loss(tmp_path):
         tmp_path,
         "loss.ensemble_reduction=pessimistic",
         "loss.ensemble_pessimism=0.5",
+        "loss.advantage_ensemble_reduction=mean",
     )
-    assert (loss.ensemble_reduction, loss.ensemble_pessimism) == ("pessimistic", 0.5)
+    assert (
+        loss.ensemble_reduction,
+        loss.ensemble_pessimism,
+        loss.advantage_ensemble_reduction,
+    ) == ("pessimistic", 0.5, "mean")
+
+
+def test_vlearn_recipe_reduces_the_advantage_as_the_target_by_default(tmp_path):
+    loss, _ = make_vlearn_loss(tmp_path, "loss.ensemble_reduction=mean")
+    assert loss.advantage_ensemble_reduction == "mean"
 
 
 class TestEntropyControl:

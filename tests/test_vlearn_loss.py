@@ -231,22 +231,39 @@ class TestVLearnLoss:
         )
 
     @pytest.mark.parametrize(
-        "kwargs, combine",
+        "kwargs, target_combine, advantage_combine",
         [
             (
                 {"ensemble_reduction": "mean", "ratio_clip": 1.5},
+                lambda v: v.mean(0),
                 lambda v: v.mean(0),
             ),
             (
                 # for two members the population std is half their distance
                 {"ensemble_reduction": "pessimistic", "ensemble_pessimism": 0.5},
                 lambda v: v.mean(0) - 0.5 * (v[0] - v[1]).abs() / 2,
+                lambda v: v.mean(0) - 0.5 * (v[0] - v[1]).abs() / 2,
+            ),
+            (
+                {"ensemble_reduction": "min", "advantage_ensemble_reduction": "mean"},
+                lambda v: v.min(0).values,
+                lambda v: v.mean(0),
+            ),
+            (
+                {"ensemble_reduction": "mean", "advantage_ensemble_reduction": "min"},
+                lambda v: v.mean(0),
+                lambda v: v.min(0).values,
             ),
         ],
-        ids=["mean", "pessimistic_half"],
+        ids=[
+            "mean",
+            "pessimistic_half",
+            "min_target_mean_advantage",
+            "mean_target_min_advantage",
+        ],
     )
-    def test_ensemble_reduction_enters_target_and_advantage(
-        self, tiny_actor, tiny_critic, kwargs, combine
+    def test_ensemble_reductions_enter_target_and_advantage(
+        self, tiny_actor, tiny_critic, kwargs, target_combine, advantage_combine
     ):
         loss = make_loss(tiny_actor, tiny_critic, **kwargs)
         perturb_(loss.value_network_params, 0.3, seed=4)
@@ -264,10 +281,14 @@ class TestVLearnLoss:
         alive = torch.tensor([1.0, 0.0, 1.0, 1.0])
         values = linear_values(loss.value_network_params, obs)
         next_target = linear_values(loss.target_value_network_params, next_obs)
-        y = reward + GAMMA * alive * combine(next_target)
+        y = reward + GAMMA * alive * target_combine(next_target)
         expected_critic = (rho * (values - y) ** 2).mean(-1).sum()
         next_values = linear_values(loss.value_network_params, next_obs)
-        advantage = reward + GAMMA * alive * combine(next_values) - combine(values)
+        advantage = (
+            reward
+            + GAMMA * alive * advantage_combine(next_values)
+            - advantage_combine(values)
+        )
         torch.testing.assert_close(out["loss_critic"], expected_critic.detach())
         torch.testing.assert_close(out["advantage_mean"], advantage.mean().detach())
         torch.testing.assert_close(
@@ -870,8 +891,17 @@ class TestVLearnLossInputs:
                 r"\['min', 'mean', 'pessimistic'\]",
             ),
             (
+                {"advantage_ensemble_reduction": "median"},
+                r"advantage_ensemble_reduction='median'; choose one of",
+            ),
+            (
                 {"ensemble_reduction": "pessimistic"},
                 r"ensemble_pessimism=None with ensemble_reduction='pessimistic'",
+            ),
+            (
+                {"advantage_ensemble_reduction": "pessimistic"},
+                r"ensemble_pessimism=None with ensemble_reduction='min' and "
+                r"advantage_ensemble_reduction='pessimistic'",
             ),
             (
                 {"ensemble_pessimism": 0.5},
@@ -898,7 +928,9 @@ class TestVLearnLossInputs:
             "reduction",
             "num_value_nets",
             "ensemble_reduction",
+            "advantage_ensemble_reduction",
             "pessimism_missing",
+            "advantage_pessimism_missing",
             "pessimism_unused",
             "pessimism_nan",
             "policy_gradient",

@@ -187,6 +187,7 @@ def make_loss_module(
         critic_lambda=lc.critic_lambda,
         ensemble_reduction=lc.ensemble_reduction,
         ensemble_pessimism=lc.ensemble_pessimism,
+        advantage_ensemble_reduction=lc.advantage_ensemble_reduction,
         policy_gradient=lc.policy_gradient,
         dual_clip=lc.dual_clip,
         entropy_coef=lc.entropy_coef,

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-import math
 from dataclasses import dataclass
 
 import torch
@@ -21,10 +19,11 @@ from torchrl.objectives.utils import (
 
 from torchrl_vlearn.objectives._checks import _as_tuple, _check_options, _gaussian_of
 from torchrl_vlearn.objectives._targets import (
-    _ENSEMBLE_REDUCTIONS,
     _NEEDS_TARGET_VALUE,
     _POLICY_GRADIENTS,
     _TARGETS,
+    _check_ensemble_reductions,
+    _ensemble_reduction,
     clip_fraction,
     effective_sample_size,
     importance_weights,
@@ -144,7 +143,8 @@ class VLearnLoss(LossModule):
             must be trajectory slices, as for ``advantage_lambda``. Only with
             ``critic_loss="wis"``. Defaults to ``0.0``.
         ensemble_reduction (str, optional): how the critic ensemble's values combine in
-            the targets and the advantage: ``"min"`` (SPEC §3, pessimistic) or
+            the targets and (unless ``advantage_ensemble_reduction`` is given) the
+            advantage: ``"min"`` (SPEC §3, pessimistic) or
             ``"mean"``. With small rewards and :math:`\gamma` near 1, the min's downward
             bias compounds through bootstrapping (a fixed point near
             :math:`-\gamma\delta/(2(1-\gamma))` for a twin spread
@@ -153,9 +153,16 @@ class VLearnLoss(LossModule):
             less ``ensemble_pessimism`` times the ensemble's (population) standard
             deviation, which for two critics runs from the mean (0) to the min (1).
             Defaults to ``"min"``.
-        ensemble_pessimism (float, optional): :math:`\beta` of
-            ``ensemble_reduction="pessimistic"``, :math:`\bar V - \beta\,\sigma_V`; required
-            by it and rejected with any other reduction. Defaults to ``None``.
+        ensemble_pessimism (float, optional): :math:`\beta` of the
+            ``"pessimistic"`` reduction, :math:`\bar V - \beta\,\sigma_V`; required
+            where either reduction is ``"pessimistic"`` and rejected otherwise.
+            Defaults to ``None``.
+        advantage_ensemble_reduction (str, optional): the reduction of the actor's
+            advantage, if it is to differ from the critic target's
+            (``ensemble_reduction``): e.g. ``"mean"`` here with ``"min"`` there keeps
+            the critic's target pessimistic while the actor's advantage loses the min's
+            state-dependent bias :math:`-\delta(s)/2`. Defaults to ``None`` (the same
+            as ``ensemble_reduction``).
         policy_gradient (str, optional): the actor's estimator. ``"ratio"`` (SPEC §4)
             differentiates :math:`\rho = \min(\tilde\pi/b, \epsilon_\rho)`, so a
             truncated sample gives no gradient. ``"truncated_score"`` (IMPALA's form) uses
@@ -328,6 +335,7 @@ class VLearnLoss(LossModule):
         critic_lambda: float = 0.0,
         ensemble_reduction: str = "min",
         ensemble_pessimism: float | None = None,
+        advantage_ensemble_reduction: str | None = None,
         policy_gradient: str = "ratio",
         dual_clip: float = 3.0,
         entropy_coef: float = 0.0,
@@ -352,22 +360,11 @@ class VLearnLoss(LossModule):
                 f"{dist_class.__name__} has a {'full' if full else 'diagonal'} "
                 f"covariance; build it with cov_type={'full' if full else 'diag'!r}."
             )
-        if ensemble_reduction not in _ENSEMBLE_REDUCTIONS:
-            raise ValueError(
-                f"ensemble_reduction={ensemble_reduction!r}; choose one of "
-                f"{list(_ENSEMBLE_REDUCTIONS)} (SPEC §3 uses 'min')."
-            )
-        if (ensemble_reduction == "pessimistic") != (ensemble_pessimism is not None):
-            raise ValueError(
-                f"ensemble_pessimism={ensemble_pessimism!r} with "
-                f"ensemble_reduction={ensemble_reduction!r}: the pessimism coefficient is "
-                "used by ensemble_reduction='pessimistic' only, and that reduction needs "
-                "one (e.g. ensemble_pessimism=0.5, halfway between the twins' mean and min)."
-            )
-        if ensemble_pessimism is not None and not math.isfinite(ensemble_pessimism):
-            raise ValueError(
-                f"ensemble_pessimism={ensemble_pessimism!r}; it must be a finite number."
-            )
+        if advantage_ensemble_reduction is None:
+            advantage_ensemble_reduction = ensemble_reduction
+        _check_ensemble_reductions(
+            ensemble_reduction, advantage_ensemble_reduction, ensemble_pessimism
+        )
         if policy_gradient not in _POLICY_GRADIENTS:
             raise ValueError(
                 f"policy_gradient={policy_gradient!r}; choose one of "
@@ -421,11 +418,11 @@ class VLearnLoss(LossModule):
         self.critic_lambda = float(critic_lambda)
         self.ensemble_reduction = ensemble_reduction
         self.ensemble_pessimism = ensemble_pessimism
-        self._combine = _ENSEMBLE_REDUCTIONS[ensemble_reduction]
-        if ensemble_pessimism is not None:
-            self._combine = functools.partial(
-                self._combine, pessimism=float(ensemble_pessimism)
-            )
+        self.advantage_ensemble_reduction = advantage_ensemble_reduction
+        self._combine = _ensemble_reduction(ensemble_reduction, ensemble_pessimism)
+        self._combine_for_advantage = _ensemble_reduction(
+            advantage_ensemble_reduction, ensemble_pessimism
+        )
         self.policy_gradient = policy_gradient
         self.dual_clip = float(dual_clip)
         self.loss_function = loss_function
@@ -739,9 +736,9 @@ class VLearnLoss(LossModule):
         log_prob = policy.get(keys.proj_log_prob)
         behaviour = tensordict.get(keys.behaviour_log_prob)
         with torch.no_grad():
-            next_value = self._combine(values["next_value"])
+            next_value = self._combine_for_advantage(values["next_value"])
             advantage = self._bootstrap(tensordict, next_value)
-            advantage = advantage - self._combine(values["value"].detach())
+            advantage = advantage - self._combine_for_advantage(values["value"].detach())
             if self.advantage_lambda > 0:
                 done = tensordict.get(("next", keys.done)).reshape(advantage.shape)
                 advantage = retrace_advantage(

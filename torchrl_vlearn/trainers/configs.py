@@ -112,6 +112,7 @@ class VLearnLossConfig(LossConfig):
     critic_lambda: float = 0.0  # 0: one-step target (SPEC §3); > 0: [slices, time]
     ensemble_reduction: str = "min"  # "min" (SPEC §3), "mean" or "pessimistic"
     ensemble_pessimism: float | None = None  # beta of "pessimistic": mean - beta * std
+    advantage_ensemble_reduction: str | None = None  # None: ensemble_reduction's
     policy_gradient: str = "ratio"  # "ratio" (SPEC §4), "truncated_score", "dual_clip"
     dual_clip: float = 3.0  # ratio truncation for negative advantages ("dual_clip")
     entropy_coef: float = 0.0

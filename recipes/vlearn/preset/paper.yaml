@@ -21,6 +21,7 @@ loss:
   critic_loss: wis
   num_value_nets: 2
   ensemble_reduction: min
+  advantage_ensemble_reduction: null
   policy_gradient: ratio
   ratio_clip: 1.0
   trust_region_coef: 1.0
