@@ -281,6 +281,7 @@ def _ensemble_reduction(
         return functools.partial(_ensemble_pessimistic, pessimism=float(pessimism))
     return _ENSEMBLE_REDUCTIONS[name]
 
+
 # The actor's estimators (VLearnLoss(policy_gradient=...)): differentiate the truncated
 # ratio (SPEC §4), or weight the score by the detached truncated ratio (IMPALA).
 _POLICY_GRADIENTS = ("ratio", "truncated_score", "dual_clip")

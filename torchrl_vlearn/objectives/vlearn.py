@@ -161,8 +161,8 @@ class VLearnLoss(LossModule):
             advantage, if it is to differ from the critic target's
             (``ensemble_reduction``): e.g. ``"mean"`` here with ``"min"`` there keeps
             the critic's target pessimistic while the actor's advantage loses the min's
-            state-dependent bias :math:`-\delta(s)/2`. Defaults to ``None`` (the same
-            as ``ensemble_reduction``).
+            spread-dependent term :math:`\delta(s)/2 - \gamma\delta(s')/2`. Defaults
+            to ``None`` (the same as ``ensemble_reduction``).
         policy_gradient (str, optional): the actor's estimator. ``"ratio"`` (SPEC §4)
             differentiates :math:`\rho = \min(\tilde\pi/b, \epsilon_\rho)`, so a
             truncated sample gives no gradient. ``"truncated_score"`` (IMPALA's form) uses
