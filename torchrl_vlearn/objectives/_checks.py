@@ -5,6 +5,8 @@ Kept out of ``vlearn.py`` so that the loss module holds the loss only (STYLE §1
 
 from __future__ import annotations
 
+import math
+
 from tensordict.nn import (
     ProbabilisticTensorDictModule,
     ProbabilisticTensorDictSequential,
@@ -13,7 +15,7 @@ from tensordict.utils import NestedKey
 from torch.distributions import MultivariateNormal
 from torchrl.modules import IndependentNormal, TanhNormal
 
-from torchrl_vlearn.objectives._targets import _TARGETS
+from torchrl_vlearn.objectives._targets import _ENSEMBLE_REDUCTIONS, _TARGETS
 
 # Distribution class -> (keyword of its scale argument, is it a Cholesky factor).
 _GAUSSIANS = {
@@ -90,3 +92,28 @@ def _check_options(critic_loss, ratio_clip, loss_function, reduction, num_value_
         raise ValueError(f"reduction={reduction!r}; choose 'mean', 'sum' or 'none'.")
     if num_value_nets < 1:
         raise ValueError(f"num_value_nets={num_value_nets!r}; use at least 1 critic.")
+
+
+def _check_ensemble_reductions(
+    critic: str, advantage: str, pessimism: float | None
+) -> None:
+    for name, reduction in (
+        ("ensemble_reduction", critic),
+        ("advantage_ensemble_reduction", advantage),
+    ):
+        if reduction not in _ENSEMBLE_REDUCTIONS:
+            raise ValueError(
+                f"{name}={reduction!r}; choose one of {list(_ENSEMBLE_REDUCTIONS)} "
+                "(SPEC §3 uses 'min')."
+            )
+    if ("pessimistic" in (critic, advantage)) != (pessimism is not None):
+        raise ValueError(
+            f"ensemble_pessimism={pessimism!r} with ensemble_reduction={critic!r} and "
+            f"advantage_ensemble_reduction={advantage!r}: the pessimism coefficient is "
+            "used by the 'pessimistic' reduction only, and that reduction needs one "
+            "(e.g. ensemble_pessimism=0.5, halfway between the twins' mean and min)."
+        )
+    if pessimism is not None and not math.isfinite(pessimism):
+        raise ValueError(
+            f"ensemble_pessimism={pessimism!r}; it must be a finite number."
+        )

@@ -249,31 +249,6 @@ _ENSEMBLE_REDUCTIONS = {
 }
 
 
-def _check_ensemble_reductions(
-    critic: str, advantage: str, pessimism: float | None
-) -> None:
-    for name, reduction in (
-        ("ensemble_reduction", critic),
-        ("advantage_ensemble_reduction", advantage),
-    ):
-        if reduction not in _ENSEMBLE_REDUCTIONS:
-            raise ValueError(
-                f"{name}={reduction!r}; choose one of {list(_ENSEMBLE_REDUCTIONS)} "
-                "(SPEC §3 uses 'min')."
-            )
-    if ("pessimistic" in (critic, advantage)) != (pessimism is not None):
-        raise ValueError(
-            f"ensemble_pessimism={pessimism!r} with ensemble_reduction={critic!r} and "
-            f"advantage_ensemble_reduction={advantage!r}: the pessimism coefficient is "
-            "used by the 'pessimistic' reduction only, and that reduction needs one "
-            "(e.g. ensemble_pessimism=0.5, halfway between the twins' mean and min)."
-        )
-    if pessimism is not None and not math.isfinite(pessimism):
-        raise ValueError(
-            f"ensemble_pessimism={pessimism!r}; it must be a finite number."
-        )
-
-
 def _ensemble_reduction(
     name: str, pessimism: float | None
 ) -> Callable[[Tensor], Tensor]:

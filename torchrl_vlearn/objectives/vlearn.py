@@ -17,12 +17,16 @@ from torchrl.objectives.utils import (
     ValueEstimators,
 )
 
-from torchrl_vlearn.objectives._checks import _as_tuple, _check_options, _gaussian_of
+from torchrl_vlearn.objectives._checks import (
+    _as_tuple,
+    _check_ensemble_reductions,
+    _check_options,
+    _gaussian_of,
+)
 from torchrl_vlearn.objectives._targets import (
     _NEEDS_TARGET_VALUE,
     _POLICY_GRADIENTS,
     _TARGETS,
-    _check_ensemble_reductions,
     _ensemble_reduction,
     clip_fraction,
     effective_sample_size,
@@ -632,7 +636,7 @@ class VLearnLoss(LossModule):
         combined: bool = False,
     ) -> Tensor:
         """The ensemble's :math:`V_i(s)` (or the targets' :math:`\\bar V_i(s)`), ``[N, *batch]``;
-        with ``combined=True`` reduced over the ensemble as the targets and advantages
+        with ``combined=True`` reduced over the ensemble as the critic's targets
         are (``ensemble_reduction``), ``[*batch]``.
 
         For diagnostics and evaluation, e.g. the value error against Monte-Carlo returns.
