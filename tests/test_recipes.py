@@ -667,7 +667,7 @@ class TestPresets:
         assert self.get(override, "loss.old_policy_tau") == 0.01
 
 
-class TestOldPolicyUpdater:
+class TestTargetUpdater:
     @staticmethod
     def make(tmp_path, *overrides):
         from torchrl.data import Bounded
@@ -711,6 +711,20 @@ class TestOldPolicyUpdater:
         expected = before.apply(lambda o, c: o + 0.25 * (c - o), current)
         for a, b in zip(
             loss.target_actor_network_params.values(True, True),
+            expected.values(True, True),
+        ):
+            torch.testing.assert_close(a.data, b)
+
+    def test_polyak_critic_targets_move_by_tau(self, tmp_path):
+        loss, updater = self.make(tmp_path, "optim.tau=0.25")
+        with torch.no_grad():  # the targets start as copies: make them differ
+            loss.value_network_params.data.apply_(lambda p: p.add_(1.0))
+        before = loss.target_value_network_params.data.clone()
+        current = loss.value_network_params.data.clone()
+        updater.step()
+        expected = before.apply(lambda t, c: t + 0.25 * (c - t), current)
+        for a, b in zip(
+            loss.target_value_network_params.values(True, True),
             expected.values(True, True),
         ):
             torch.testing.assert_close(a.data, b)
