@@ -730,6 +730,32 @@ class TestTargetUpdater:
             torch.testing.assert_close(a.data, b)
 
 
+    @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
+    @pytest.mark.parametrize("value", ["0", "-0.1", "1.5", "true"])
+    def test_target_rate_must_be_in_zero_one(self, tmp_path, recipe, value):
+        # 0 freezes the targets at their first copy, > 1 overshoots: neither is an error
+        # of TorchRL's SoftUpdate (tau=0) or one that names the option
+        cfg = make_cfg(recipe, tmp_path, f"optim.tau={value}")
+        with pytest.raises(ValueError, match=rf"(?i)optim.tau={value}.*\(0, 1\]"):
+            (vlearn_train if recipe == "vlearn" else sac_train).main(cfg)
+
+    @pytest.mark.parametrize("value", ["0", "2"])
+    def test_old_policy_rate_must_be_in_zero_one(self, tmp_path, value):
+        with pytest.raises(ValueError, match=rf"loss.old_policy_tau={value}.*\(0, 1\]"):
+            self.make(tmp_path, f"loss.old_policy_tau={value}")
+
+    def test_hard_copy_ignores_the_old_policy_rate(self, tmp_path):
+        _, updater = self.make(
+            tmp_path, "loss.old_policy_tau=0", "loss.old_policy_hard_copy_every=3"
+        )
+        assert updater.hard_copy_every == 3
+
+    @pytest.mark.parametrize("value", ["-1", "2.5", "true"])
+    def test_hard_copy_every_must_be_a_count(self, tmp_path, value):
+        with pytest.raises(ValueError, match=rf"(?i)old_policy_hard_copy_every={value}"):
+            self.make(tmp_path, f"loss.old_policy_hard_copy_every={value}")
+
+
 class TestUpdatesPerStep:
     def test_utd_ratio_sets_the_gradient_steps_per_policy_step(self, tmp_path):
         cfg = make_cfg("vlearn", tmp_path, "optim.utd_ratio=2")

@@ -5,6 +5,7 @@ its optimisers; everything else lives here once, one module per concept:
 
 - ``envs``: dm_control, Gymnasium MuJoCo and MyoSuite behind one ``env`` config;
 - ``networks``: the actor and the critic;
+- ``options``: checks of single config values (type and range) that name the option;
 - ``data``: TorchRL's ``Collector``, the replay buffer, warm-up log-probs;
 - ``loggers``: csv, W&B or TensorBoard through ``torchrl.record.loggers``;
 - ``evaluation``: deterministic evaluation episodes;
@@ -47,7 +48,8 @@ from recipes.common.envs import make_environment  # noqa: E402
 from recipes.common.evaluation import evaluate, evaluate_with_values  # noqa: E402
 from recipes.common.loggers import make_logger  # noqa: E402
 from recipes.common.loop import Agent, OptimizerGroup, train  # noqa: E402
-from recipes.common.networks import make_actor, make_critic, require_bool  # noqa: E402
+from recipes.common.networks import make_actor, make_critic  # noqa: E402
+from recipes.common.options import require_bool, require_polyak_rate  # noqa: E402
 
 __all__ = [
     "Agent",
@@ -66,6 +68,7 @@ __all__ = [
     "make_replay_buffer",
     "replay_buffer_state",
     "require_bool",
+    "require_polyak_rate",
     "save_checkpoint",
     "train",
 ]

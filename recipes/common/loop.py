@@ -53,7 +53,7 @@ from recipes.common.data import (
 from recipes.common.envs import make_environment
 from recipes.common.evaluation import evaluate, evaluate_with_values
 from recipes.common.loggers import make_logger
-from recipes.common.networks import require_bool
+from recipes.common.options import require_bool, require_polyak_rate
 from recipes.common.provenance import write_provenance
 
 
@@ -378,6 +378,7 @@ def _train(
     _check_counts(cfg)
     updates_per_batch = _updates_per_batch(cfg)  # checked before anything is built
     _check_critic_updates(cfg)
+    require_polyak_rate("optim.tau", cfg.optim.tau, "each target critic")
     algorithm = cfg.algorithm
     resume_state = (
         load_checkpoint(cfg.resume, algorithm=algorithm) if cfg.resume else None

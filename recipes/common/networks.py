@@ -22,17 +22,11 @@ from torchrl_vlearn.modules import (
     ResidualBlock,
 )
 
+from recipes.common.options import require_bool
+
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU}
 _DISTRIBUTIONS = ("tanh_normal", "normal")
 _ARCHITECTURES = ("mlp", "residual")
-
-
-def require_bool(name: str, value, meaning: str) -> bool:
-    """``value`` of the boolean option ``name``, or an error naming it and ``meaning``
-    (what true and false do): hydra reads ``1`` or ``maybe`` as an int or a string."""
-    if not isinstance(value, bool):
-        raise ValueError(f"{name}={value!r}: expected {meaning}.")
-    return value
 
 
 def _mlp(in_features: int, out_features: int, net_cfg: DictConfig) -> nn.Sequential:

@@ -1,0 +1,28 @@
+"""Checks of single config values that more than one part of the harness reads.
+
+Hydra parses ``1``, ``maybe`` or ``2e-2`` by their look, so a wrong type or range would
+otherwise reach the training loop and fail far from the option, or not fail at all.
+"""
+
+from __future__ import annotations
+
+
+def require_bool(name: str, value, meaning: str) -> bool:
+    """``value`` of the boolean option ``name``, or an error naming it and ``meaning``
+    (what true and false do): hydra reads ``1`` or ``maybe`` as an int or a string."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name}={value!r}: expected {meaning}.")
+    return value
+
+
+def require_polyak_rate(name: str, value, follows: str) -> float:
+    """``value`` of the Polyak rate ``name`` (``target <- target + rate (online -
+    target)``), or an error naming it: 0 would freeze ``follows`` at its initial copy
+    for the whole run, and a rate above 1 overshoots and diverges, both without a word."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1:
+        raise ValueError(
+            f"{name}={value!r}: expected a Polyak rate in (0, 1], the share by which "
+            f"{follows} moves toward the online network each update (e.g. 0.005; 1 is a "
+            "copy every update)."
+        )
+    return float(value)
