@@ -702,33 +702,28 @@ class TestTargetUpdater:
         resumed.load_state_dict(updater.state_dict())
         assert resumed.updates == 2
 
+    @staticmethod
+    def assert_one_step_moves_by(rate, updater, online, target):
+        """One ``updater.step()`` moves ``target`` by ``rate`` of its way to ``online``."""
+        with torch.no_grad():  # targets start as copies: make them differ
+            online.data.apply_(lambda p: p.add_(1.0))
+        before, current = target.data.clone(), online.data.clone()
+        updater.step()
+        expected = before.apply(lambda t, c: t + rate * (c - t), current)
+        for a, b in zip(target.values(True, True), expected.values(True, True)):
+            torch.testing.assert_close(a.data, b)
+
     def test_polyak_old_policy_moves_by_tau_pi(self, tmp_path):
         loss, updater = self.make(tmp_path, "loss.old_policy_tau=0.25")
-        self.perturb(loss)  # the old policy starts as a copy: make them differ
-        before = loss.target_actor_network_params.data.clone()
-        current = loss.actor_network_params.data.clone()
-        updater.step()
-        expected = before.apply(lambda o, c: o + 0.25 * (c - o), current)
-        for a, b in zip(
-            loss.target_actor_network_params.values(True, True),
-            expected.values(True, True),
-        ):
-            torch.testing.assert_close(a.data, b)
+        self.assert_one_step_moves_by(
+            0.25, updater, loss.actor_network_params, loss.target_actor_network_params
+        )
 
     def test_polyak_critic_targets_move_by_tau(self, tmp_path):
         loss, updater = self.make(tmp_path, "optim.tau=0.25")
-        with torch.no_grad():  # the targets start as copies: make them differ
-            loss.value_network_params.data.apply_(lambda p: p.add_(1.0))
-        before = loss.target_value_network_params.data.clone()
-        current = loss.value_network_params.data.clone()
-        updater.step()
-        expected = before.apply(lambda t, c: t + 0.25 * (c - t), current)
-        for a, b in zip(
-            loss.target_value_network_params.values(True, True),
-            expected.values(True, True),
-        ):
-            torch.testing.assert_close(a.data, b)
-
+        self.assert_one_step_moves_by(
+            0.25, updater, loss.value_network_params, loss.target_value_network_params
+        )
 
     @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
     @pytest.mark.parametrize("value", ["0", "-0.1", "1.5", "true"])
