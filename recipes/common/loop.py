@@ -378,7 +378,9 @@ def _train(
     _check_counts(cfg)
     updates_per_batch = _updates_per_batch(cfg)  # checked before anything is built
     _check_critic_updates(cfg)
-    require_polyak_rate("optim.tau", cfg.optim.tau, "each target critic")
+    require_polyak_rate(
+        "optim.tau", cfg.optim.tau, "each target critic moves toward its critic"
+    )
     algorithm = cfg.algorithm
     resume_state = (
         load_checkpoint(cfg.resume, algorithm=algorithm) if cfg.resume else None

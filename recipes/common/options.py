@@ -15,14 +15,15 @@ def require_bool(name: str, value, meaning: str) -> bool:
     return value
 
 
-def require_polyak_rate(name: str, value, follows: str) -> float:
+def require_polyak_rate(name: str, value, moves: str) -> float:
     """``value`` of the Polyak rate ``name`` (``target <- target + rate (online -
-    target)``), or an error naming it: 0 would freeze ``follows`` at its initial copy
-    for the whole run, and a rate above 1 overshoots and diverges, both without a word."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1:
+    target)``), or an error naming it and what ``moves``: 0 would freeze the target at its
+    initial copy for the whole run, and a rate above 1 overshoots and diverges, both
+    without a word."""
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (is_number and 0 < value <= 1):
         raise ValueError(
-            f"{name}={value!r}: expected a Polyak rate in (0, 1], the share by which "
-            f"{follows} moves toward the online network each update (e.g. 0.005; 1 is a "
-            "copy every update)."
+            f"{name}={value!r}: expected a Polyak rate in (0, 1], the share of the way "
+            f"{moves} each update (e.g. 0.005; 1 is a copy every update)."
         )
     return float(value)

@@ -205,10 +205,14 @@ def make_loss_module(
         )
     tau_pi = lc.old_policy_tau
     if hard_copy_every == 0:  # a hard copy does not read the rate
-        tau_pi = require_polyak_rate("loss.old_policy_tau", tau_pi, "the old policy")
+        tau_pi = require_polyak_rate(
+            "loss.old_policy_tau", tau_pi, "the old policy moves toward the actor"
+        )
     updater = TargetUpdater(
         loss,
-        tau=require_polyak_rate("optim.tau", cfg.optim.tau, "each target critic"),
+        tau=require_polyak_rate(
+            "optim.tau", cfg.optim.tau, "each target critic moves toward its critic"
+        ),
         tau_pi=tau_pi,
         hard_copy_every=hard_copy_every,
     )
