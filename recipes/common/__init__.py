@@ -49,7 +49,11 @@ from recipes.common.evaluation import evaluate, evaluate_with_values  # noqa: E4
 from recipes.common.loggers import make_logger  # noqa: E402
 from recipes.common.loop import Agent, OptimizerGroup, train  # noqa: E402
 from recipes.common.networks import make_actor, make_critic  # noqa: E402
-from recipes.common.options import require_bool, require_polyak_rate  # noqa: E402
+from recipes.common.options import (  # noqa: E402
+    require_bool,
+    require_count,
+    require_polyak_rate,
+)
 
 __all__ = [
     "Agent",
@@ -68,6 +72,7 @@ __all__ = [
     "make_replay_buffer",
     "replay_buffer_state",
     "require_bool",
+    "require_count",
     "require_polyak_rate",
     "save_checkpoint",
     "train",

@@ -53,7 +53,7 @@ from recipes.common.data import (
 from recipes.common.envs import make_environment
 from recipes.common.evaluation import evaluate, evaluate_with_values
 from recipes.common.loggers import make_logger
-from recipes.common.options import require_bool, require_polyak_rate
+from recipes.common.options import require_bool, require_count, require_polyak_rate
 from recipes.common.provenance import write_provenance
 
 
@@ -196,12 +196,12 @@ def _make_critic_update(
 def _check_critic_updates(cfg: DictConfig, agent: Agent | None = None) -> int:
     """``optim.critic_updates``: critic steps per actor step (1: only the joint step).
     Checked before anything is built, and against the recipe once its agent exists."""
-    n = cfg.optim.get("critic_updates", 1)
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise ValueError(
-            f"optim.critic_updates={n!r}: expected an integer >= 1, the critic's "
-            "gradient steps per actor step (1 = one joint step, as in the paper)."
-        )
+    n = require_count(
+        "optim.critic_updates",
+        cfg.optim.get("critic_updates", 1),
+        1,
+        "the critic's gradient steps per actor step (1 = one joint step, as in the paper)",
+    )
     if n > 1 and agent is not None and agent.critic_loss_fn is None:
         raise ValueError(
             f"optim.critic_updates={n}: recipe {cfg.algorithm!r} has no critic-only "

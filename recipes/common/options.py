@@ -15,6 +15,17 @@ def require_bool(name: str, value, meaning: str) -> bool:
     return value
 
 
+def require_count(name: str, value, minimum: int, meaning: str) -> int:
+    """``value`` of the integer option ``name``, at least ``minimum``, or an error
+    naming it and ``meaning`` (what it counts): hydra reads ``2.5`` as a float and
+    ``true`` as a bool."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(
+            f"{name}={value!r}: expected an integer >= {minimum}, {meaning}."
+        )
+    return value
+
+
 def require_polyak_rate(name: str, value, moves: str) -> float:
     """``value`` of the Polyak rate ``name`` (``target <- target + rate (online -
     target)``), or an error naming it and what ``moves``: 0 would freeze the target at its

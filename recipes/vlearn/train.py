@@ -28,6 +28,7 @@ from recipes.common import (
     make_critic,
     OptimizerGroup,
     require_bool,
+    require_count,
     require_polyak_rate,
     train,
 )
@@ -194,15 +195,13 @@ def make_loss_module(
         entropy_coef=lc.entropy_coef,
     )
     loss.make_value_estimator(gamma=lc.gamma)
-    hard_copy_every = lc.old_policy_hard_copy_every
-    if isinstance(hard_copy_every, bool) or not (
-        isinstance(hard_copy_every, int) and hard_copy_every >= 0
-    ):
-        raise ValueError(
-            f"loss.old_policy_hard_copy_every={hard_copy_every!r}: expected an integer "
-            ">= 0, the updates between copies of the actor into pi_old (0: Polyak "
-            "averaging at loss.old_policy_tau instead)."
-        )
+    hard_copy_every = require_count(
+        "loss.old_policy_hard_copy_every",
+        lc.old_policy_hard_copy_every,
+        0,
+        "the updates between copies of the actor into pi_old (0: Polyak averaging at "
+        "loss.old_policy_tau instead)",
+    )
     tau_pi = lc.old_policy_tau
     if hard_copy_every == 0:  # a hard copy does not read the rate
         tau_pi = require_polyak_rate(
@@ -210,6 +209,7 @@ def make_loss_module(
         )
     updater = TargetUpdater(
         loss,
+        # the loop checks it too, before anything is built; this covers make_agent alone
         tau=require_polyak_rate(
             "optim.tau", cfg.optim.tau, "each target critic moves toward its critic"
         ),
