@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl_vlearn.objectives import value_error
 
 
 def evaluate(env, policy, *, episodes: int, max_steps: int) -> list[float]:
@@ -43,12 +44,7 @@ def evaluate_with_values(
     for rollout in _rollouts(env, policy, episodes, max_steps):
         reward = rollout["next", "reward"].reshape(-1)
         returns.append(float(reward.sum()))
-        to_go, running = torch.empty_like(reward), torch.zeros(())
-        for t in range(reward.numel() - 1, -1, -1):
-            running = reward[t] + gamma * running
-            to_go[t] = running
-        usable = max(reward.numel() - int(3 / (1 - gamma)), reward.numel() // 2, 1)
         with torch.no_grad():
             values = value_fn(rollout).reshape(-1)
-        errors.append((values[:usable] - to_go[:usable]).mean())
+        errors.append(value_error(values, reward, gamma))
     return returns, float(torch.stack(errors).mean())

@@ -51,6 +51,7 @@ from recipes.common.data import (
     replay_buffer_state,
 )
 from recipes.common.envs import make_environment
+from recipes.common.episodes import EpisodeRecorder
 from recipes.common.evaluation import evaluate, evaluate_with_values
 from recipes.common.loggers import make_logger
 from recipes.common.options import require_bool, require_count, require_polyak_rate
@@ -86,6 +87,10 @@ class Agent:
     # batch -> the critic's loss alone (writing the batch's priority): enables
     # optim.critic_updates > 1, critic-only steps between the joint ones
     critic_loss_fn: Callable[[TensorDictBase], torch.Tensor] | None = None
+    # a finished training episode of the policy ([T]: observations normalised as the
+    # networks see them, rewards, step counts) -> metrics to log: e.g. adapting the
+    # critics' pessimism to their error against its returns
+    episode_hook: Callable[[TensorDictBase], dict] | None = None
 
 
 def _check_counts(cfg: DictConfig) -> None:
@@ -546,6 +551,7 @@ def _train(
         unit="frame",
         mininterval=cfg.logger.pbar_interval,
     )
+    episodes = EpisodeRecorder() if agent.episode_hook is not None else None
     start, start_frames, last_eval = time.perf_counter(), frames, float("nan")
     timeit.reset()
     batches = iter(collector)
@@ -593,6 +599,15 @@ def _train(
                     critic_losses
                 ).mean()["loss_critic"]
         collector.update_policy_weights_()
+
+        # --- episode hook --------------------------------------------------------
+        # only the policy's episodes: a batch of warm-up frames is random actions
+        if episodes is not None and frames - batch_frames >= cfg.collector.init_random_frames:
+            with timeit("episode_hook"):
+                for episode in episodes.add(batch):
+                    if obs_norm is not None:
+                        episode = policy.normalize(episode)
+                    metrics.update(agent.episode_hook(episode))
 
         # --- log -----------------------------------------------------------------
         metrics.update(_episode_metrics(batch, ar))

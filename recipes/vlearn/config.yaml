@@ -66,6 +66,7 @@ loss:
   num_value_nets: 2            # twin V, combined by ensemble_reduction in targets and advantages
   ensemble_reduction: min      # min (SPEC §3, pessimistic) | mean | pessimistic (mean - ensemble_pessimism * std)
   ensemble_pessimism: null     # beta of ensemble_reduction=pessimistic: 0 the twins' mean, 1 their min
+  ensemble_pessimism_rate: 0.0 # > 0: after each training episode beta steps this share of the way to where the critic is unbiased on its returns
   advantage_ensemble_reduction: null  # the actor's advantage's reduction if not ensemble_reduction's (min | mean | pessimistic)
   policy_gradient: ratio       # ratio (SPEC §4: grad of the truncated ratio) | truncated_score (IMPALA: rho_bar grad log pi~) | dual_clip
   dual_clip: 3.0               # dual_clip only: the ratio's truncation where the advantage is negative (>= ratio_clip)

@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import optim
 from torchrl.objectives import SoftUpdate
 from torchrl_vlearn.modules import EntropyControl, gaussian_entropy, TRPLProjection
-from torchrl_vlearn.objectives import VLearnLoss
+from torchrl_vlearn.objectives import AdaptivePessimism, VLearnLoss
 
 from recipes.common import (
     Agent,
@@ -243,6 +243,33 @@ def make_optimizers(cfg: DictConfig, loss: VLearnLoss) -> list[OptimizerGroup]:
     ]
 
 
+def make_pessimism_adaptation(cfg: DictConfig, loss: VLearnLoss):
+    """``loss.ensemble_pessimism_rate > 0``: after each training episode the critics'
+    pessimism steps toward the value unbiased on its returns (``AdaptivePessimism``);
+    ``None`` at 0 (``loss.ensemble_pessimism`` stays as set)."""
+    lc = cfg.loss
+    rate = lc.get("ensemble_pessimism_rate", 0.0)
+    meaning = (
+        "the step of loss.ensemble_pessimism toward the critics' unbiased value after "
+        "each training episode (0: it stays as set)"
+    )
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 <= rate <= 1:
+        raise ValueError(
+            f"loss.ensemble_pessimism_rate={rate!r}: expected a number in [0, 1], {meaning}."
+        )
+    if rate == 0:
+        return None
+    if lc.ensemble_pessimism is None:
+        raise ValueError(
+            f"loss.ensemble_pessimism_rate={rate!r} adapts loss.ensemble_pessimism, which "
+            f"loss.ensemble_reduction={lc.ensemble_reduction!r} does not use: add "
+            "loss.ensemble_reduction=pessimistic loss.ensemble_pessimism=1.0 (starting "
+            "from the twins' min), or set loss.ensemble_pessimism_rate=0."
+        )
+    adaptation = AdaptivePessimism(loss, rate=float(rate), gamma=lc.gamma)
+    return adaptation.update
+
+
 def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
     actor = make_actor(cfg.network, obs_dim, action_spec)
     value = make_critic(cfg.network, obs_dim)
@@ -266,6 +293,7 @@ def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
         # the ensemble combined as the advantage combines it (SPEC §4: the min)
         value_fn=lambda rollout: loss.state_values(rollout, combined=True),
         critic_loss_fn=critic_loss_fn,
+        episode_hook=make_pessimism_adaptation(cfg, loss),
     )
 
 

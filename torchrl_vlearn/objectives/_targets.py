@@ -10,7 +10,6 @@ See SPEC §3 for the critic and §4 for the actor.
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Callable
 
@@ -235,7 +234,7 @@ def _ensemble_mean(values: Tensor) -> Tensor:
     return values.mean(0)
 
 
-def _ensemble_pessimistic(values: Tensor, pessimism: float) -> Tensor:
+def _ensemble_pessimistic(values: Tensor, pessimism: Tensor | float) -> Tensor:
     # mean - beta * std (population std): for two members std = |V1 - V2| / 2, so beta = 1
     # is their min and beta = 0 their mean (TOP's form, Moskovitz et al. 2021).
     return values.mean(0) - pessimism * values.std(0, correction=0)
@@ -249,12 +248,12 @@ _ENSEMBLE_REDUCTIONS = {
 }
 
 
-def _ensemble_reduction(
-    name: str, pessimism: float | None
-) -> Callable[[Tensor], Tensor]:
+def _reduce_ensemble(
+    name: str, values: Tensor, pessimism: Tensor | float | None
+) -> Tensor:
     if name == "pessimistic":
-        return functools.partial(_ensemble_pessimistic, pessimism=float(pessimism))
-    return _ENSEMBLE_REDUCTIONS[name]
+        return _ensemble_pessimistic(values, pessimism)
+    return _ENSEMBLE_REDUCTIONS[name](values)
 
 
 # The actor's estimators (VLearnLoss(policy_gradient=...)): differentiate the truncated

@@ -27,7 +27,7 @@ from torchrl_vlearn.objectives._targets import (
     _NEEDS_TARGET_VALUE,
     _POLICY_GRADIENTS,
     _TARGETS,
-    _ensemble_reduction,
+    _reduce_ensemble,
     clip_fraction,
     effective_sample_size,
     importance_weights,
@@ -159,8 +159,11 @@ class VLearnLoss(LossModule):
             Defaults to ``"min"``.
         ensemble_pessimism (float, optional): :math:`\beta` of the
             ``"pessimistic"`` reduction, :math:`\bar V - \beta\,\sigma_V`; required
-            where either reduction is ``"pessimistic"`` and rejected otherwise.
-            Defaults to ``None``.
+            where either reduction is ``"pessimistic"`` and rejected otherwise. Kept
+            as the buffer ``ensemble_pessimism`` (saved in the ``state_dict``), which
+            may be changed during training, e.g. by
+            :class:`~torchrl_vlearn.objectives.AdaptivePessimism`. Defaults to
+            ``None``.
         advantage_ensemble_reduction (str, optional): the reduction of the actor's
             advantage, if it is to differ from the critic target's
             (``ensemble_reduction``): e.g. ``"mean"`` here with ``"min"`` there keeps
@@ -421,12 +424,13 @@ class VLearnLoss(LossModule):
         self.advantage_lambda = float(advantage_lambda)
         self.critic_lambda = float(critic_lambda)
         self.ensemble_reduction = ensemble_reduction
-        self.ensemble_pessimism = ensemble_pessimism
-        self.advantage_ensemble_reduction = advantage_ensemble_reduction
-        self._combine = _ensemble_reduction(ensemble_reduction, ensemble_pessimism)
-        self._combine_for_advantage = _ensemble_reduction(
-            advantage_ensemble_reduction, ensemble_pessimism
+        # a buffer, not a float: it may change while training (AdaptivePessimism), a
+        # compiled update reads its current value, and a checkpoint keeps it
+        self.register_coeff_buffer(
+            "ensemble_pessimism",
+            None if ensemble_pessimism is None else float(ensemble_pessimism),
         )
+        self.advantage_ensemble_reduction = advantage_ensemble_reduction
         self.policy_gradient = policy_gradient
         self.dual_clip = float(dual_clip)
         self.loss_function = loss_function
@@ -646,6 +650,18 @@ class VLearnLoss(LossModule):
         )
         values = self._ensemble(tensordict.select(*self.value_network.in_keys), params)
         return self._combine(values) if combined else values
+
+    def _combine(self, values: Tensor) -> Tensor:
+        """The ensemble ``[N, *batch]`` reduced as the critic's targets reduce it."""
+        return _reduce_ensemble(
+            self.ensemble_reduction, values, self.ensemble_pessimism
+        )
+
+    def _combine_for_advantage(self, values: Tensor) -> Tensor:
+        """The ensemble ``[N, *batch]`` reduced as the actor's advantage reduces it."""
+        return _reduce_ensemble(
+            self.advantage_ensemble_reduction, values, self.ensemble_pessimism
+        )
 
     def _uses_stacked_ensemble(self) -> bool:
         # The stacked function returns the network's one output; set_keys may since have
