@@ -29,6 +29,7 @@ from hydra import compose, initialize_config_dir
 from recipes import common
 from recipes.common import loop, networks, provenance
 from recipes.common import CheckpointError
+from recipes.common.episodes import EpisodeRecorder
 from recipes.sac import train as sac_train
 from recipes.vlearn import train as vlearn_train
 
@@ -851,9 +852,96 @@ def test_vlearn_recipe_passes_the_ensemble_reduction_to_the_loss(tmp_path):
     )
     assert (
         loss.ensemble_reduction,
-        loss.ensemble_pessimism,
+        float(loss.ensemble_pessimism),
         loss.advantage_ensemble_reduction,
     ) == ("pessimistic", 0.5, "mean")
+
+
+def transitions(traj_ids, steps, done_at=()):
+    """Flat collector rows: trajectory ids, step counts, rewards = 10 id + step."""
+    ids = torch.tensor(traj_ids)
+    step = torch.tensor(steps)
+    done = torch.zeros(len(steps), 1, dtype=torch.bool)
+    for i in done_at:
+        done[i] = True
+    return TensorDict(
+        {
+            "observation": torch.randn(len(steps), 4),
+            "step_count": step.unsqueeze(-1),
+            ("collector", "traj_ids"): ids,
+            ("next", "reward"): (10.0 * ids + step).float().unsqueeze(-1),
+            ("next", "done"): done,
+            ("next", "terminated"): done.clone(),
+        },
+        [len(steps)],
+    )
+
+
+class TestEpisodeRecorder:
+    def test_reassembles_interleaved_episodes_across_batches_in_step_order(self):
+        recorder = EpisodeRecorder()
+        # two environments' trajectories 1 and 2, interleaved, over two batches
+        assert recorder.add(transitions([1, 2, 1, 2], [0, 0, 1, 1])) == []
+        finished = recorder.add(transitions([2, 1, 2, 1], [2, 2, 3, 3], done_at=[3]))
+        assert len(finished) == 1
+        rewards = finished[0]["next", "reward"].reshape(-1).tolist()
+        assert rewards == [10.0, 11.0, 12.0, 13.0]  # trajectory 1, steps 0 to 3
+        later = recorder.add(transitions([2], [4], done_at=[0]))
+        assert later[0]["next", "reward"].reshape(-1).tolist() == [20, 21, 22, 23, 24]
+
+    def test_skips_an_episode_it_did_not_see_from_its_first_step(self):
+        recorder = EpisodeRecorder()
+        # trajectory 5 began before recording (e.g. in the random warm-up)
+        assert recorder.add(transitions([5, 5, 6], [7, 8, 0], done_at=[1])) == []
+        finished = recorder.add(transitions([6], [1], done_at=[0]))
+        assert [len(e) for e in finished] == [2]
+
+
+class TestAdaptivePessimism:
+    def test_rate_needs_the_pessimistic_reduction(self, tmp_path):
+        with pytest.raises(ValueError, match="loss.ensemble_reduction=pessimistic"):
+            make_vlearn_loss(tmp_path, "loss.ensemble_pessimism_rate=0.1")
+
+    @pytest.mark.parametrize("value", ["-0.1", "1.5", "true"])
+    def test_rate_must_be_in_zero_to_one(self, tmp_path, value):
+        with pytest.raises(ValueError, match="loss.ensemble_pessimism_rate"):
+            make_vlearn_loss(
+                tmp_path,
+                "loss.ensemble_reduction=pessimistic",
+                "loss.ensemble_pessimism=1.0",
+                f"loss.ensemble_pessimism_rate={value}",
+            )
+
+    def test_off_by_default(self, tmp_path):
+        cfg = make_cfg("vlearn", tmp_path)
+        from torchrl.data import Bounded
+
+        agent = vlearn_train.make_agent(cfg, 4, Bounded(-1.0, 1.0, shape=(3,)))
+        assert agent.episode_hook is None
+
+    def test_each_policy_episode_moves_the_checkpointed_pessimism(self, tmp_path):
+        # 1000-frame cartpole episodes: the first holds the 400 warm-up frames and is
+        # skipped, the second (frames 1000-2000) is the policy's
+        cfg = make_cfg(
+            "vlearn",
+            tmp_path,
+            "collector.total_frames=2000",
+            "eval.every_frames=2000",
+            "checkpoint.every_frames=2000",
+            "loss.ensemble_reduction=pessimistic",
+            "loss.ensemble_pessimism=1.0",
+            "loss.ensemble_pessimism_rate=0.5",
+        )
+        summary = vlearn_train.main(cfg)
+        run_dir = Path(summary["run_dir"])
+        [(step, beta)] = read_scalar(run_dir, "train/ensemble_pessimism")
+        [(_, error_mean)] = read_scalar(run_dir, "train/episode_value_error_mean")
+        [(_, spread)] = read_scalar(run_dir, "train/episode_ensemble_spread")
+        assert step == 2000
+        target = min(max(error_mean / spread, 0.0), 1.0)
+        assert beta == pytest.approx(1.0 + 0.5 * (target - 1.0), abs=1e-5)
+        state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+        assert state["loss"]["ensemble_pessimism"].item() == pytest.approx(beta)
 
 
 def test_vlearn_recipe_reduces_the_advantage_as_the_target_by_default(tmp_path):

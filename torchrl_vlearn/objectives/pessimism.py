@@ -95,7 +95,7 @@ class AdaptivePessimism:
         ...                       ("next", "reward"): torch.rand(400, 1)}, [400])
         >>> metrics = adapt.update(episode)
         >>> sorted(metrics)
-        ['train/ensemble_pessimism', 'train/episode_value_error', 'train/episode_value_error_mean']
+        ['train/ensemble_pessimism', 'train/episode_ensemble_spread', 'train/episode_value_error', 'train/episode_value_error_mean']
     """
 
     def __init__(self, loss, *, rate: float, gamma: float) -> None:
@@ -117,8 +117,8 @@ class AdaptivePessimism:
     def update(self, episode: TensorDictBase) -> dict[str, Tensor]:
         """One finished episode (``[T]``: the critics' inputs and ``("next", "reward")``,
         optionally ``("next", "terminated")``), in order; returns what it measured:
-        the error of the critic's combined estimate and of the ensemble's mean, and the
-        new β."""
+        the error of the critic's combined estimate (with β as it was) and of the
+        ensemble's mean, the mean ensemble spread :math:`\sigma_V`, and the new β."""
         reward = episode.get(("next", "reward")).reshape(-1)
         terminated = episode.get(("next", "terminated"), None)
         terminated = bool(terminated is not None and terminated.reshape(-1)[-1])
@@ -127,8 +127,8 @@ class AdaptivePessimism:
         mean, spread = values.mean(0), values.std(0, correction=0)
         usable = unbiased_return_steps(reward.numel(), self.gamma, terminated)
         error_mean = value_error(mean, reward, self.gamma, terminated)
-        error = error_mean - beta * spread[:usable].mean()
         spread = spread[:usable].mean()
+        error = error_mean - beta * spread  # of V-bar - beta sigma, with beta as it was
         if spread > 0:  # identical critics: every beta gives the same estimate
             target = (error_mean / spread).clamp(0.0, 1.0)
             beta.lerp_(target.to(beta.dtype), self.rate)
@@ -136,4 +136,5 @@ class AdaptivePessimism:
             "train/ensemble_pessimism": beta.detach().clone(),
             "train/episode_value_error": error,
             "train/episode_value_error_mean": error_mean,
+            "train/episode_ensemble_spread": spread,
         }
