@@ -49,6 +49,9 @@ PANELS = {
     "value error (V - MC return)": ("eval/value_error",),
     "value mean V(s)": ("train/value_mean",),
     "ensemble spread max V - min V": ("train/value_spread",),
+    # with loss.ensemble_pessimism_rate > 0 only (AdaptivePessimism)
+    "value error on training episodes": ("train/episode_value_error",),
+    "ensemble pessimism beta": ("train/ensemble_pessimism",),
 }
 
 
