@@ -602,7 +602,8 @@ def _train(
 
         # --- episode hook --------------------------------------------------------
         # only the policy's episodes: a batch of warm-up frames is random actions
-        if episodes is not None and frames - batch_frames >= cfg.collector.init_random_frames:
+        policy_batch = frames - batch_frames >= cfg.collector.init_random_frames
+        if episodes is not None and policy_batch:
             with timeit("episode_hook"):
                 for episode in episodes.add(batch):
                     if obs_norm is not None:
