@@ -156,7 +156,10 @@ def test_diagnostics_plot_reads_the_logged_scalars(tmp_path):
     )
     run_dir = Path(summary["run_dir"])
     found = diagnostics.read_diagnostics(run_dir)
-    assert set(found) == set(diagnostics.PANELS)
+    # the adapted pessimism's panels need a finished policy episode, which 800 frames of
+    # cartpole do not hold (test_recipes.py, TestAdaptivePessimism, reads them)
+    adaptive = {"value error on training episodes", "ensemble pessimism beta"}
+    assert set(found) == set(diagnostics.PANELS) - adaptive
     frames, snr = found["advantage SNR: abs(mean) / std"]
     _, mean = diagnostics._read(run_dir, "train/advantage_mean")
     _, std = diagnostics._read(run_dir, "train/advantage_std")

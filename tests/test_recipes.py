@@ -21,6 +21,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
+from torchrl_vlearn import diagnostics
 from torchrl_vlearn.data import uniform_log_prob
 from torchrl_vlearn.modules import ResidualBlock
 from torchrl_vlearn.objectives import VLearnLoss
@@ -942,6 +943,9 @@ class TestAdaptivePessimism:
         assert beta == pytest.approx(1.0 + 0.5 * (target - 1.0), abs=1e-5)
         state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
         assert state["loss"]["ensemble_pessimism"].item() == pytest.approx(beta)
+        panels = diagnostics.read_diagnostics(run_dir)
+        assert panels["ensemble pessimism beta"][1].tolist() == pytest.approx([beta])
+        assert "value error on training episodes" in panels
 
 
 def test_vlearn_recipe_reduces_the_advantage_as_the_target_by_default(tmp_path):
