@@ -605,6 +605,8 @@ def _train(
         policy_batch = frames - batch_frames >= cfg.collector.init_random_frames
         if episodes is not None and policy_batch:
             with timeit("episode_hook"):
+                # with several environments, episodes that end in the same batch
+                # each run the hook; the last one's metrics are the ones logged
                 for episode in episodes.add(batch):
                     if obs_norm is not None:
                         episode = policy.normalize(episode)
