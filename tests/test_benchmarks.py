@@ -443,3 +443,24 @@ def test_a_finished_run_replaces_its_partial_archive(tmp_path, monkeypatch):
     learning.archive_run(run_dir, archive, partial=True)
     assert learning.run_one(("vlearn", "dog-stand", 0), args, []).startswith("done")
     assert not (archive / "results" / run_dir.name / learning.PARTIAL).exists()
+
+
+@pytest.mark.parametrize("recipe", ["vlearn", "sac"])
+def test_policy_entropy_of_a_checkpoint_obeys_the_squash(tmp_path, recipe):
+    """The tanh contracts, so the squashed entropy is below the Gaussian's, and no density
+    on cartpole's [-1, 1] has more entropy than the uniform's log 2."""
+    from recipes.sac import train as sac_train
+    from recipes.vlearn import train as vlearn_train
+    from tests.test_recipes import make_cfg
+
+    policy_entropy = import_benchmark("policy_entropy")
+    main = {"vlearn": vlearn_train.main, "sac": sac_train.main}[recipe]
+    summary = main(make_cfg(recipe, tmp_path, "network.state_dependent_std=false"))
+    checkpoint = Path(summary["run_dir"]) / "checkpoints" / "last.pt"
+    out = policy_entropy.policy_entropy(checkpoint, steps=20, samples=256)
+    # one learned std, one action dimension: the Gaussian's entropy is exact
+    assert out["std_min"] == out["std_max"]
+    gaussian = 0.5 * math.log(2 * math.pi * math.e) + math.log(out["std_median"])
+    assert out["gaussian"] == pytest.approx(gaussian, abs=1e-5)
+    assert out["squashed"] < out["gaussian"]
+    assert out["squashed"] < math.log(2.0) + 0.05  # 5120 draws: Monte-Carlo error ~0.01

@@ -378,6 +378,23 @@ class TestCheckpoint:
 
 
 class TestLogging:
+    @pytest.mark.parametrize("recipe", ["vlearn", "sac"])
+    def test_behaviour_entropy_is_minus_the_policy_batches_mean_log_prob(
+        self, tmp_path, recipe
+    ):
+        cfg = make_cfg(recipe, tmp_path, "checkpoint.replay_buffer=true")
+        common.train(cfg, RECIPES[recipe].make_agent)
+        run_dir = tmp_path / recipe
+        state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+        rb = common.make_replay_buffer(cfg.replay_buffer, batch_size=8, device="cpu")
+        common.load_replay_buffer_state(rb, state["replay_buffer"])
+        log_prob = rb[:200]["action_log_prob"]  # 4 batches of 50; the first 2 uniform
+        logged = read_scalar(run_dir, "train/behaviour_entropy")
+        # only the policy's batches: the warm-up's uniform density is not the policy's
+        assert [step for step, _ in logged] == [600, 800]
+        expected = [-log_prob[100:150].mean().item(), -log_prob[150:].mean().item()]
+        assert [v for _, v in logged] == pytest.approx(expected, rel=1e-5)
+
     def test_wandb_offline_run_writes_history(self, tmp_path, monkeypatch):
         pytest.importorskip("wandb")
         monkeypatch.setenv("WANDB_MODE", "offline")

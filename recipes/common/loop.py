@@ -341,6 +341,16 @@ def _episode_metrics(batch: TensorDictBase, action_repeat: int) -> dict:
     }
 
 
+def _behaviour_entropy(batch: TensorDictBase) -> dict:
+    """``-mean(action_log_prob)`` of the policy's collected actions: a Monte-Carlo estimate
+    of its entropy in the action space (after the tanh squash), the measure TorchRL's
+    ``SACLoss`` logs as ``entropy`` — so the two recipes' exploration noise compare
+    directly, which the loss's pre-squash Gaussian entropy does not."""
+    if "action_log_prob" not in batch.keys():
+        return {}
+    return {"train/behaviour_entropy": -batch["action_log_prob"].float().mean()}
+
+
 @contextlib.contextmanager
 def _subnormals_flushed(enabled: bool):
     """Flush subnormal floats to zero on the CPU (``torch.set_flush_denormal``) while inside.
@@ -614,6 +624,8 @@ def _train(
 
         # --- log -----------------------------------------------------------------
         metrics.update(_episode_metrics(batch, ar))
+        if policy_batch:  # warm-up frames carry the uniform density, not the policy's
+            metrics.update(_behaviour_entropy(batch))
         elapsed = time.perf_counter() - start
         metrics.update(
             {
