@@ -9,7 +9,8 @@ Reads the CSV scalars of recipe run directories (``logger.backend=csv``): the im
 weights (mean, effective sample size as a fraction of the batch, fraction clipped at
 ``ratio_clip``), the trust region (fraction of states where the mean / covariance bound
 binds, ``KL(projected, old)``), the advantage's signal-to-noise ratio over the batch
-(``|mean| / std``), the policy's entropy, and the critic: its error against Monte-Carlo
+(``|mean| / std``), the policy's entropy (its pre-squash Gaussian's) and the collected
+actions' (``-log pi`` after the squash, what SAC logs as its entropy), and the critic: its error against Monte-Carlo
 returns on evaluation episodes, its mean value and the ensemble's spread (what a min over
 the ensemble subtracts at every bootstrap); and, where a run adapts the ensemble's pessimism
 (``loss.ensemble_pessimism_rate``), its β and the critic's error on training episodes. Per
@@ -48,6 +49,8 @@ PANELS = {
     "KL(projected to old)": ("train/kl_projected_old",),
     "advantage SNR: abs(mean) / std": ("train/advantage_mean", "train/advantage_std"),
     "policy entropy": ("train/entropy",),
+    # -log pi of the collected actions, after the squash: SAC's train/entropy measure
+    "behaviour entropy (action space)": ("train/behaviour_entropy",),
     "value error (V - MC return)": ("eval/value_error",),
     "value mean V(s)": ("train/value_mean",),
     "ensemble spread max V - min V": ("train/value_spread",),
