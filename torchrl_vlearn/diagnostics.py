@@ -11,10 +11,10 @@ weights (mean, effective sample size as a fraction of the batch, fraction clippe
 binds, ``KL(projected, old)``), the advantage's signal-to-noise ratio over the batch
 (``|mean| / std``), the policy's entropy (its pre-squash Gaussian's) and the collected
 actions' (``-log pi`` after the squash, what SAC logs as its entropy), and the critic: its
-error against Monte-Carlo returns on evaluation episodes, its mean value and the ensemble's spread (what a min over
-the ensemble subtracts at every bootstrap); and, where a run adapts the ensemble's pessimism
-(``loss.ensemble_pessimism_rate``), its β and the critic's error on training episodes. Per
-method: the mean over seeds (line) and the range (band), smoothed over a few logging steps.
+error against Monte-Carlo returns on evaluation episodes, its mean value and the
+ensemble's spread (what a min over the ensemble subtracts at every bootstrap); and, where a
+run adapts the ensemble's pessimism (``loss.ensemble_pessimism_rate``), its β and the
+critic's error on training episodes. Per method: the mean over seeds (line) and the range (band), smoothed over a few logging steps.
 A markdown table of each panel's value at the start of learning and at the end goes next to
 the figure.
 
