@@ -1,13 +1,14 @@
 """How noisy are the actions a checkpoint's policy collects? Its entropy, in two measures.
 
 Vlearn logs the entropy of its pre-squash Gaussian; TorchRL's SAC logs ``-log pi(a|s)`` of
-actions drawn from its tanh-squashed policy, in the action box. This loads a Vlearn or SAC
-checkpoint (``run_dir/checkpoints/last.pt``), plays one training-like episode with the
-stochastic policy on the run's own task, and reports both over its states:
+actions drawn from its tanh-squashed policy, in the action box. This loads the last
+checkpoint of a Vlearn or SAC run directory (``<run>/checkpoints/last.pt``), plays one
+training-like episode with the stochastic policy on the run's own task, and reports both
+over its states:
 
-    python benchmarks/policy_entropy.py runs/<run>/checkpoints/last.pt [--steps 300]
+    python benchmarks/policy_entropy.py runs/<run> [--steps 300]
 
-- ``gaussian``: sum over dimensions of 0.5 ln(2 pi e) + ln std, the pre-squash entropy;
+- ``gaussian``: the pre-squash Gaussian's differential entropy;
 - ``squashed``: the mean of ``-log pi(a|s)`` over ``--samples`` actions per state, drawn
   from the policy's own (TanhNormal) distribution: SAC's ``train/entropy`` measure.
 """
@@ -15,7 +16,6 @@ stochastic policy on the run's own task, and reports both over its states:
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -24,27 +24,36 @@ from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recipes.common.envs import make_environment  # noqa: E402
+from recipes.common import load_checkpoint, make_environment  # noqa: E402
+from recipes.common.loop import _make_observation_norm  # noqa: E402
 from recipes.common.networks import make_actor  # noqa: E402
-from torchrl_vlearn.modules import RunningObservationNorm  # noqa: E402
+from torchrl_vlearn.modules import gaussian_entropy  # noqa: E402
 
 
 def policy_entropy(
-    checkpoint: Path, *, steps: int = 300, samples: int = 256, seed: int = 0
+    run_dir: Path, *, steps: int = 300, samples: int = 256, seed: int = 0
 ) -> dict[str, float]:
-    """Mean pre-squash and squashed entropy over ``steps`` states of one stochastic play,
-    and the std's min / median / max over states and dimensions."""
-    torch.manual_seed(seed)
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    """Mean pre-squash and squashed entropy over ``steps`` states of one stochastic play
+    of ``run_dir``'s last checkpoint, and the std's min / median / max over states and
+    dimensions."""
+    path = Path(run_dir) / "checkpoints" / "last.pt"
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path} does not exist: expected a run directory written by the recipes "
+            "(they keep a checkpoint in <run>/checkpoints/last.pt)."
+        )
+    # the run's config names its recipe; the checkpoint is checked against it
+    algorithm = OmegaConf.load(Path(run_dir) / "config.yaml").algorithm
+    state = load_checkpoint(path, algorithm=algorithm)
     cfg = OmegaConf.create(state["config"])
+    torch.manual_seed(seed)
     env = make_environment(cfg.env)
     env.set_seed(seed)
     obs_dim = env.observation_spec["observation"].shape[-1]
     actor = make_actor(cfg.network, obs_dim, env.action_spec_unbatched)
     actor.load_state_dict(state["actor"])
-    norm = None
-    if state.get("observation_norm") is not None:
-        norm = RunningObservationNorm(obs_dim)
+    norm = _make_observation_norm(cfg.network, obs_dim, "cpu")
+    if norm is not None:
         norm.load_state_dict(state["observation_norm"])
 
     gaussian, squashed, stds = [], [], []
@@ -55,11 +64,10 @@ def policy_entropy(
             if norm is not None:
                 inputs["observation"] = norm(inputs["observation"])
             dist = actor.get_dist(inputs)
-            scale = inputs["scale"]
-            gaussian.append((0.5 * math.log(2 * math.pi * math.e) + scale.log()).sum())
+            gaussian.append(gaussian_entropy(inputs["scale"]))
             actions = dist.sample((samples,))
             squashed.append(-dist.log_prob(actions).mean())
-            stds.append(scale)
+            stds.append(inputs["scale"])
             td["action"] = actions[0]
             td = env.step(td)["next"]
             if td["done"].any():
@@ -78,16 +86,16 @@ def policy_entropy(
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("run_dir", type=Path)
     parser.add_argument("--steps", type=int, default=300, help="policy steps played")
     parser.add_argument("--samples", type=int, default=256, help="actions per state")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     out = policy_entropy(
-        args.checkpoint, steps=args.steps, samples=args.samples, seed=args.seed
+        args.run_dir, steps=args.steps, samples=args.samples, seed=args.seed
     )
-    print(f"{args.checkpoint}: {out['task']}, {args.steps} states")
+    print(f"{args.run_dir}: {out['task']}, {args.steps} states")
     print(f"  pre-squash Gaussian entropy: {out['gaussian']:.1f} nats")
     print(f"  squashed entropy (-log pi):  {out['squashed']:.1f} nats")
     print(

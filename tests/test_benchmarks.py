@@ -456,11 +456,16 @@ def test_policy_entropy_of_a_checkpoint_obeys_the_squash(tmp_path, recipe):
     policy_entropy = import_benchmark("policy_entropy")
     main = {"vlearn": vlearn_train.main, "sac": sac_train.main}[recipe]
     summary = main(make_cfg(recipe, tmp_path, "network.state_dependent_std=false"))
-    checkpoint = Path(summary["run_dir"]) / "checkpoints" / "last.pt"
-    out = policy_entropy.policy_entropy(checkpoint, steps=20, samples=256)
+    out = policy_entropy.policy_entropy(summary["run_dir"], steps=20, samples=256)
     # one learned std, one action dimension: the Gaussian's entropy is exact
     assert out["std_min"] == out["std_max"]
     gaussian = 0.5 * math.log(2 * math.pi * math.e) + math.log(out["std_median"])
     assert out["gaussian"] == pytest.approx(gaussian, abs=1e-5)
     assert out["squashed"] < out["gaussian"]
     assert out["squashed"] < math.log(2.0) + 0.05  # 5120 draws: Monte-Carlo error ~0.01
+
+
+def test_policy_entropy_names_a_directory_without_a_checkpoint(tmp_path):
+    policy_entropy = import_benchmark("policy_entropy")
+    with pytest.raises(FileNotFoundError, match="checkpoints/last.pt"):
+        policy_entropy.policy_entropy(tmp_path)

@@ -14,9 +14,9 @@ actions' (``-log pi`` after the squash, what SAC logs as its entropy), and the c
 error against Monte-Carlo returns on evaluation episodes, its mean value and the
 ensemble's spread (what a min over the ensemble subtracts at every bootstrap); and, where a
 run adapts the ensemble's pessimism (``loss.ensemble_pessimism_rate``), its β and the
-critic's error on training episodes. Per method: the mean over seeds (line) and the range (band), smoothed over a few logging steps.
-A markdown table of each panel's value at the start of learning and at the end goes next to
-the figure.
+critic's error on training episodes. Per method: the mean over seeds (line) and the range
+(band), smoothed over a few logging steps. A markdown table of each panel's value at the
+start of learning and at the end goes next to the figure.
 
 ``--window 80000 100000`` adds a second table: each run's mean of every panel over the logged
 steps in that frame window, one row per run — the numbers a results page quotes per seed::
