@@ -40,7 +40,7 @@ from omegaconf import OmegaConf
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from recipes.common import (  # noqa: E402
-    load_checkpoint,
+    load_run_checkpoint,
     make_environment,
     make_replay_buffer,
 )
@@ -62,15 +62,7 @@ def _recipe(cfg):
 
 def load_run(run_dir: Path):
     """Agent, replay buffer and observation norm of ``run_dir``'s last checkpoint."""
-    path = run_dir / "checkpoints" / "last.pt"
-    if not path.exists():
-        raise FileNotFoundError(
-            f"{path} does not exist: expected a run directory written by the recipes "
-            "(benchmarks/learning.py keeps a checkpoint in <run>/checkpoints/last.pt)."
-        )
-    # the run's config names its recipe; the checkpoint is checked against it
-    algorithm = OmegaConf.load(run_dir / "config.yaml").algorithm
-    state = load_checkpoint(path, algorithm=algorithm)
+    path, state = load_run_checkpoint(run_dir)
     cfg = OmegaConf.create(state["config"])
     if state.get("replay_buffer") is None:
         raise ValueError(

@@ -24,7 +24,7 @@ from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recipes.common import load_checkpoint, make_environment  # noqa: E402
+from recipes.common import load_run_checkpoint, make_environment  # noqa: E402
 from recipes.common.loop import _make_observation_norm  # noqa: E402
 from recipes.common.networks import make_actor  # noqa: E402
 from torchrl_vlearn.modules import gaussian_entropy  # noqa: E402
@@ -36,15 +36,7 @@ def policy_entropy(
     """Mean pre-squash and squashed entropy over ``steps`` states of one stochastic play
     of ``run_dir``'s last checkpoint, and the std's min / median / max over states and
     dimensions."""
-    path = Path(run_dir) / "checkpoints" / "last.pt"
-    if not path.exists():
-        raise FileNotFoundError(
-            f"{path} does not exist: expected a run directory written by the recipes "
-            "(they keep a checkpoint in <run>/checkpoints/last.pt)."
-        )
-    # the run's config names its recipe; the checkpoint is checked against it
-    algorithm = OmegaConf.load(Path(run_dir) / "config.yaml").algorithm
-    state = load_checkpoint(path, algorithm=algorithm)
+    _, state = load_run_checkpoint(run_dir)
     cfg = OmegaConf.create(state["config"])
     torch.manual_seed(seed)
     env = make_environment(cfg.env)

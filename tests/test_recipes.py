@@ -376,6 +376,22 @@ class TestCheckpoint:
         with pytest.raises(CheckpointError, match="no such checkpoint"):
             sac_train.main(make_cfg("sac", tmp_path, f"resume={tmp_path / 'nope.pt'}"))
 
+    def test_run_checkpoint_is_checked_against_the_recipe_its_config_names(
+        self, tmp_path
+    ):
+        from recipes.common.checkpoints import CHECKPOINT_VERSION, save_checkpoint
+
+        with pytest.raises(FileNotFoundError, match="checkpoints/last.pt"):
+            common.load_run_checkpoint(tmp_path)
+        state = {"version": CHECKPOINT_VERSION, "algorithm": "vlearn"}
+        save_checkpoint(common.last_checkpoint_path(tmp_path), state)
+        (tmp_path / "config.yaml").write_text("algorithm: vlearn\n")
+        path, loaded = common.load_run_checkpoint(tmp_path)
+        assert path == tmp_path / "checkpoints" / "last.pt" and loaded == state
+        (tmp_path / "config.yaml").write_text("algorithm: sac\n")
+        with pytest.raises(CheckpointError, match="written by the 'vlearn' recipe"):
+            common.load_run_checkpoint(tmp_path)
+
 
 class TestLogging:
     @pytest.mark.parametrize("recipe", ["vlearn", "sac"])

@@ -34,7 +34,9 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
 
 from recipes.common.checkpoints import (
     CheckpointError,
+    last_checkpoint_path,
     load_checkpoint,
+    load_run_checkpoint,
     save_checkpoint,
 )  # noqa: E402
 from recipes.common.data import (  # noqa: E402
@@ -62,7 +64,9 @@ __all__ = [
     "evaluate",
     "evaluate_with_values",
     "fill_warmup_log_prob",
+    "last_checkpoint_path",
     "load_checkpoint",
+    "load_run_checkpoint",
     "load_replay_buffer_state",
     "make_actor",
     "make_collector",

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 CHECKPOINT_VERSION = 1
 
@@ -64,6 +65,31 @@ def load_checkpoint(path: str | Path, *, algorithm: str) -> dict:
             f"resume it with recipes/{state['algorithm']}/train.py, not {algorithm!r}."
         )
     return state
+
+
+def last_checkpoint_path(run_dir: str | Path) -> Path:
+    """Where the training loop keeps a run directory's latest checkpoint."""
+    return Path(run_dir) / "checkpoints" / "last.pt"
+
+
+def load_run_checkpoint(run_dir: str | Path) -> tuple[Path, dict]:
+    """The last checkpoint of a run directory the recipes wrote, and its path.
+
+    The run's ``config.yaml`` names its recipe; the checkpoint is checked against it
+    (:func:`load_checkpoint`).
+
+    Raises:
+        FileNotFoundError: ``run_dir`` holds no ``checkpoints/last.pt``.
+        CheckpointError: as :func:`load_checkpoint`.
+    """
+    path = last_checkpoint_path(run_dir)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path} does not exist: expected a run directory written by the recipes "
+            "(they keep a checkpoint in <run>/checkpoints/last.pt)."
+        )
+    algorithm = OmegaConf.load(Path(run_dir) / "config.yaml").algorithm
+    return path, load_checkpoint(path, algorithm=algorithm)
 
 
 def load_module_state(name: str, module, state: dict, path) -> None:

@@ -35,6 +35,7 @@ from torchrl_vlearn.modules import (
 from recipes.common.checkpoints import (
     CHECKPOINT_VERSION,
     CheckpointError,
+    last_checkpoint_path,
     load_checkpoint,
     load_module_state,
     rng_state,
@@ -511,7 +512,7 @@ def _train(
             state = _checkpoint_state(
                 cfg, run_dir, agent, replay_buffer, counters, logger, obs_norm
             )
-            save_checkpoint(run_dir / "checkpoints" / "last.pt", state)
+            save_checkpoint(last_checkpoint_path(run_dir), state)
 
     total_frames = cfg.collector.total_frames
     random_frames_left = max(0, cfg.collector.init_random_frames - frames)
