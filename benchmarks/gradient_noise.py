@@ -42,10 +42,10 @@ sys.path.insert(0, str(ROOT))
 from recipes.common import (  # noqa: E402
     load_run_checkpoint,
     make_environment,
+    make_observation_norm,
     make_replay_buffer,
 )
 from recipes.common.loop import (  # noqa: E402
-    _make_observation_norm,
     _normalize_transitions,
     _restore,
 )
@@ -74,7 +74,7 @@ def load_run(run_dir: Path):
     obs_dim = env.observation_spec["observation"].shape[-1]
     agent = _recipe(cfg).make_agent(cfg, obs_dim, env.action_spec_unbatched)
     env.close()
-    obs_norm = _make_observation_norm(cfg.network, obs_dim, "cpu")
+    obs_norm = make_observation_norm(cfg.network, obs_dim, "cpu")
     replay_buffer = make_replay_buffer(
         cfg.replay_buffer, batch_size=cfg.optim.batch_size, device="cpu"
     )

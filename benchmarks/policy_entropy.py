@@ -24,8 +24,11 @@ from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recipes.common import load_run_checkpoint, make_environment  # noqa: E402
-from recipes.common.loop import _make_observation_norm  # noqa: E402
+from recipes.common import (  # noqa: E402
+    load_run_checkpoint,
+    make_environment,
+    make_observation_norm,
+)
 from recipes.common.networks import make_actor  # noqa: E402
 from torchrl_vlearn.modules import gaussian_entropy  # noqa: E402
 
@@ -44,7 +47,7 @@ def policy_entropy(
     obs_dim = env.observation_spec["observation"].shape[-1]
     actor = make_actor(cfg.network, obs_dim, env.action_spec_unbatched)
     actor.load_state_dict(state["actor"])
-    norm = _make_observation_norm(cfg.network, obs_dim, "cpu")
+    norm = make_observation_norm(cfg.network, obs_dim, "cpu")
     if norm is not None:
         norm.load_state_dict(state["observation_norm"])
 

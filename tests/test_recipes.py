@@ -641,6 +641,12 @@ class TestNetworkOptions:
         with pytest.raises(ValueError, match="network.state_dependent_std='maybe'"):
             vlearn_train.main(cfg)
 
+    def test_observation_norm_must_be_a_boolean(self, tmp_path):
+        # before, any truthy string (even "false" quoted, or "no") switched the norm on
+        cfg = make_cfg("vlearn", tmp_path, "network.observation_norm=no")
+        with pytest.raises(ValueError, match="network.observation_norm='no'"):
+            vlearn_train.main(cfg)
+
     @pytest.mark.parametrize("trained_with", [False, True], ids=["raw", "normalised"])
     def test_resume_with_the_other_observation_norm_is_refused(
         self, tmp_path, trained_with

@@ -50,7 +50,11 @@ from recipes.common.envs import make_environment  # noqa: E402
 from recipes.common.evaluation import evaluate, evaluate_with_values  # noqa: E402
 from recipes.common.loggers import make_logger  # noqa: E402
 from recipes.common.loop import Agent, OptimizerGroup, train  # noqa: E402
-from recipes.common.networks import make_actor, make_critic  # noqa: E402
+from recipes.common.networks import (  # noqa: E402
+    make_actor,
+    make_critic,
+    make_observation_norm,
+)
 from recipes.common.options import (  # noqa: E402
     require_bool,
     require_count,
@@ -73,6 +77,7 @@ __all__ = [
     "make_critic",
     "make_environment",
     "make_logger",
+    "make_observation_norm",
     "make_replay_buffer",
     "replay_buffer_state",
     "require_bool",

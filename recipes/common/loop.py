@@ -55,6 +55,7 @@ from recipes.common.envs import make_environment
 from recipes.common.episodes import EpisodeRecorder
 from recipes.common.evaluation import evaluate, evaluate_with_values
 from recipes.common.loggers import make_logger
+from recipes.common.networks import make_observation_norm
 from recipes.common.options import require_bool, require_count, require_polyak_rate
 from recipes.common.provenance import write_provenance
 
@@ -307,16 +308,6 @@ def _checkpoint_state(
     }
 
 
-def _make_observation_norm(
-    net_cfg: DictConfig, obs_dim: int, device
-) -> RunningObservationNorm | None:
-    """``network.observation_norm``: running statistics every network input is normalised
-    with (SimBa's RSNorm); the replay buffer keeps raw observations."""
-    if not net_cfg.get("observation_norm", False):
-        return None
-    return RunningObservationNorm(obs_dim).to(device)
-
-
 def _normalize_transitions(
     sample: TensorDictBase, obs_norm: RunningObservationNorm
 ) -> TensorDictBase:
@@ -433,7 +424,7 @@ def _train(
     agent = make_agent(cfg, obs_dim, action_spec)
     critic_updates = _check_critic_updates(cfg, agent)
     agent.loss_module.to(device)
-    obs_norm = _make_observation_norm(cfg.network, obs_dim, device)
+    obs_norm = make_observation_norm(cfg.network, obs_dim, device)
     eval_policy = agent.eval_policy or agent.actor
     policy = agent.actor
     value_fn = agent.value_fn

@@ -20,6 +20,7 @@ from torchrl.modules import (
 )
 from torchrl_vlearn.modules import (
     ResidualBlock,
+    RunningObservationNorm,
 )
 
 from recipes.common.options import require_bool
@@ -175,3 +176,18 @@ def make_critic(
         return ValueOperator(_mlp(obs_dim, 1, net_cfg), in_keys=["observation"])
     net = _ConcatInputs(_mlp(obs_dim + action_dim, 1, net_cfg))
     return ValueOperator(net, in_keys=["observation", "action"])
+
+
+def make_observation_norm(
+    net_cfg: DictConfig, obs_dim: int, device="cpu"
+) -> RunningObservationNorm | None:
+    """``network.observation_norm``: running statistics every network input is normalised
+    with (SimBa's RSNorm), or ``None`` when it is off; the replay buffer keeps raw
+    observations."""
+    if not require_bool(
+        "network.observation_norm",
+        net_cfg.get("observation_norm", False),
+        "true (normalise every network input with running statistics) or false",
+    ):
+        return None
+    return RunningObservationNorm(obs_dim).to(device)
