@@ -4,7 +4,7 @@
 its optimisers; everything else lives here once, one module per concept:
 
 - ``envs``: dm_control, Gymnasium MuJoCo and MyoSuite behind one ``env`` config;
-- ``networks``: the actor and the critic;
+- ``networks``: the actor, the critic and the observation norm;
 - ``options``: checks of single config values (type and range) that name the option;
 - ``data``: TorchRL's ``Collector``, the replay buffer, warm-up log-probs;
 - ``loggers``: csv, W&B or TensorBoard through ``torchrl.record.loggers``;
