@@ -44,10 +44,8 @@ from recipes.common import (  # noqa: E402
     make_environment,
     make_observation_norm,
     make_replay_buffer,
-)
-from recipes.common.loop import (  # noqa: E402
-    _normalize_transitions,
-    _restore,
+    normalize_transitions,
+    restore_checkpoint,
 )
 
 
@@ -78,7 +76,7 @@ def load_run(run_dir: Path):
     replay_buffer = make_replay_buffer(
         cfg.replay_buffer, batch_size=cfg.optim.batch_size, device="cpu"
     )
-    counters = _restore(agent, replay_buffer, state, path, obs_norm)
+    counters = restore_checkpoint(agent, replay_buffer, state, path, obs_norm)
     return cfg, agent, replay_buffer, obs_norm, counters.frames
 
 
@@ -91,7 +89,7 @@ def batch_gradients(agent, replay_buffer, obs_norm, batch_size: int, count: int)
         rows = torch.randint(len(replay_buffer), (batch_size,))
         batch = replay_buffer.storage[rows]
         if obs_norm is not None:
-            batch = _normalize_transitions(batch, obs_norm)
+            batch = normalize_transitions(batch, obs_norm)
         out = agent.loss_module(batch)
         for group in agent.groups:
             if group.name not in grads:

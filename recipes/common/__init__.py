@@ -49,7 +49,13 @@ from recipes.common.data import (  # noqa: E402
 from recipes.common.envs import make_environment  # noqa: E402
 from recipes.common.evaluation import evaluate, evaluate_with_values  # noqa: E402
 from recipes.common.loggers import make_logger  # noqa: E402
-from recipes.common.loop import Agent, OptimizerGroup, train  # noqa: E402
+from recipes.common.loop import (  # noqa: E402
+    Agent,
+    OptimizerGroup,
+    normalize_transitions,
+    restore_checkpoint,
+    train,
+)
 from recipes.common.networks import (  # noqa: E402
     make_actor,
     make_critic,
@@ -79,10 +85,12 @@ __all__ = [
     "make_logger",
     "make_observation_norm",
     "make_replay_buffer",
+    "normalize_transitions",
     "replay_buffer_state",
     "require_bool",
     "require_count",
     "require_polyak_rate",
+    "restore_checkpoint",
     "save_checkpoint",
     "train",
 ]

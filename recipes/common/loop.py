@@ -240,7 +240,9 @@ def _resolve_run_dir(
     return Path(resume_state["run_dir"])
 
 
-def _restore(agent: Agent, replay_buffer, state: dict, path, obs_norm=None) -> Counters:
+def restore_checkpoint(
+    agent: Agent, replay_buffer, state: dict, path, obs_norm=None
+) -> Counters:
     """Load a checkpoint's modules, optimisers, buffer and RNG; return its counters."""
     load_module_state("loss module", agent.loss_module, state["loss"], path)
     saved_norm = state.get("observation_norm")
@@ -281,7 +283,7 @@ def _checkpoint_state(
     logger,
     obs_norm=None,
 ) -> dict:
-    """Everything a resume needs (see :func:`_restore`)."""
+    """Everything a resume needs (see :func:`restore_checkpoint`)."""
     return {
         "version": CHECKPOINT_VERSION,
         "algorithm": cfg.algorithm,
@@ -308,7 +310,7 @@ def _checkpoint_state(
     }
 
 
-def _normalize_transitions(
+def normalize_transitions(
     sample: TensorDictBase, obs_norm: RunningObservationNorm
 ) -> TensorDictBase:
     """Normalise a sampled batch's ``observation`` and ``("next", "observation")``."""
@@ -445,7 +447,9 @@ def _train(
     )
     wandb_id = None
     if resume_state:
-        counters = _restore(agent, replay_buffer, resume_state, cfg.resume, obs_norm)
+        counters = restore_checkpoint(
+            agent, replay_buffer, resume_state, cfg.resume, obs_norm
+        )
         wandb_id = resume_state.get("wandb_id")
     frames, updates = counters.frames, counters.updates
     next_eval, next_ckpt = counters.next_eval, counters.next_ckpt
@@ -533,7 +537,7 @@ def _train(
         with timeit("sample"):
             sample = replay_buffer.sample().to(device)
             if obs_norm is not None:
-                sample = _normalize_transitions(sample, obs_norm)
+                sample = normalize_transitions(sample, obs_norm)
         return sample
 
     learning_starts = max(cfg.collector.init_random_frames, cfg.optim.batch_size * ar)
