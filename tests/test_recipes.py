@@ -704,6 +704,7 @@ class TestPresets:
         assert self.get(fast, "loss.critic_lambda") == 0.95
         assert self.get(fast, "replay_buffer.slice_len") == 8
         assert self.get(fast, "network.state_dependent_std") is False
+        assert self.get(fast, "optim.actor_lr") == 1.0e-4
         override = self.compose_preset("preset=fast", "loss.old_policy_tau=0.01")
         assert self.get(override, "loss.old_policy_tau") == 0.01
 

@@ -19,6 +19,12 @@ network:
   # (docs/RESULTS.md, "A state-independent std on ..."). A policy choice, not part of the
   # network that SAC with fast's network shares (benchmarks/learning.py).
   state_dependent_std: false
+optim:
+  # The actor's Adam step 3x smaller than SPEC's 3e-4. Added 2026-12-24: ahead on dog-stand
+  # (6 seeds) and cheetah-run, level on walker-walk at 100k frames; the slower actor binds
+  # the mean bound on half as many dog-stand states and keeps a larger effective batch
+  # (docs/RESULTS.md, "The actor's step size 3x smaller ...").
+  actor_lr: 1.0e-4
 replay_buffer:
   # Batches of 8-step trajectory slices (32 x 8 = 256 transitions), for critic_lambda.
   slice_len: 8
