@@ -11,8 +11,9 @@ metric:
   goal: maximize
 parameters:
   optim.actor_lr:
+    # preset=fast's 1e-4 helped on dog-stand and cheetah-run (docs/RESULTS.md): keep it inside
     distribution: log_uniform_values
-    min: 1.0e-4
+    min: 3.0e-5
     max: 1.0e-3
   optim.critic_lr:
     distribution: log_uniform_values
