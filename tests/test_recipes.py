@@ -673,6 +673,7 @@ class TestPresets:
         "projection.mean_bound": 0.05,
         "projection.cov_bound": 5.0e-3,
         "projection.bounds_per_action_dim": False,
+        "projection.mean_bound_reference_dim": None,
         "optim.batch_size": 256,
         "optim.utd_ratio": 1.0,
     }
@@ -1056,6 +1057,49 @@ class TestTrustRegionBounds:
     def test_bounds_per_action_dim_must_be_a_boolean(self, tmp_path):
         with pytest.raises(ValueError, match="projection.bounds_per_action_dim=1"):
             make_vlearn_loss(tmp_path, "projection.bounds_per_action_dim=1")
+
+    @pytest.mark.parametrize("action_dim", [1, 6, 38])
+    def test_mean_bound_scales_with_the_square_root_of_the_action_dimension(
+        self, tmp_path, action_dim
+    ):
+        loss, _ = make_vlearn_loss(
+            tmp_path,
+            "projection.mean_bound=0.025",
+            "projection.mean_bound_reference_dim=6",
+            action_dim=action_dim,
+        )
+        proj = loss.projection.projection
+        assert proj.mean_bound == pytest.approx(0.025 * (action_dim / 6) ** 0.5)
+        assert proj.cov_bound == 0.005  # the covariance bound is left as it is
+
+    def test_mean_bound_at_its_reference_dimension_is_the_configured_number(
+        self, tmp_path
+    ):
+        # bit for bit: runs with the bound given as a number are the option's runs
+        loss, _ = make_vlearn_loss(
+            tmp_path,
+            "projection.mean_bound=0.025",
+            "projection.mean_bound_reference_dim=6",
+            action_dim=6,
+        )
+        assert loss.projection.projection.mean_bound == 0.025
+
+    @pytest.mark.parametrize("reference", ["0", "2.5", "true"])
+    def test_mean_bound_reference_dim_must_be_a_positive_integer(
+        self, tmp_path, reference
+    ):
+        with pytest.raises(ValueError, match="projection.mean_bound_reference_dim="):
+            make_vlearn_loss(
+                tmp_path, f"projection.mean_bound_reference_dim={reference}"
+            )
+
+    def test_mean_bound_cannot_scale_both_by_square_root_and_linearly(self, tmp_path):
+        with pytest.raises(ValueError, match="bounds_per_action_dim=true"):
+            make_vlearn_loss(
+                tmp_path,
+                "projection.mean_bound_reference_dim=6",
+                "projection.bounds_per_action_dim=true",
+            )
 
 
 class TestTrajectorySlices:

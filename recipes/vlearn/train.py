@@ -12,6 +12,8 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
+import math
+
 import hydra
 import torch
 from omegaconf import DictConfig
@@ -153,6 +155,37 @@ def _bounds_per_action_dim(p: DictConfig) -> bool:
     )
 
 
+def _mean_bound_sqrt_scale(p: DictConfig, action_dim: int) -> float:
+    """``projection.mean_bound_reference_dim``: ``mean_bound`` holds at that many action
+    dimensions and scales with the square root of the ratio elsewhere.
+
+    The mean part of the KL, 1/2 sum_i (dmu_i / sigma_i)^2, grows with the action dimension
+    d, so a fixed bound shrinks each dimension's step as d^(-1/2) and a per-dimension bound
+    (``bounds_per_action_dim``) not at all; sqrt(d / d0) lies between, d^(-1/4). Measured
+    (docs/RESULTS.md, rules 177-190): the 6-D tasks prefer 0.025, dog-stand (38-D) neither
+    0.025 nor the per-dimension 0.158 but 0.05; the square root is an interpolation of those
+    points, not derived.
+    """
+    reference = p.get("mean_bound_reference_dim")
+    if reference is None:
+        return 1.0
+    reference = require_count(
+        "projection.mean_bound_reference_dim",
+        reference,
+        1,
+        "the action dimension at which projection.mean_bound holds (e.g. 6), or null "
+        "for the same mean bound on every task",
+    )
+    if _bounds_per_action_dim(p):
+        raise ValueError(
+            f"projection.mean_bound_reference_dim={reference} with "
+            "projection.bounds_per_action_dim=true: both scale the mean bound with the "
+            "action dimension (square root and linear); set one of them, the other to "
+            "null / false."
+        )
+    return math.sqrt(action_dim / reference)
+
+
 def make_loss_module(
     cfg: DictConfig, actor, value, action_dim: int
 ) -> tuple[VLearnLoss, TargetUpdater]:
@@ -170,7 +203,7 @@ def make_loss_module(
         scale = action_dim if _bounds_per_action_dim(p) else 1
         projection = TRPLProjection(
             p.kind,
-            p.mean_bound * scale,
+            p.mean_bound * scale * _mean_bound_sqrt_scale(p, action_dim),
             p.cov_bound * scale,
             cov_type="diag",
             entropy_control=make_entropy_control(cfg, action_dim),

@@ -35,5 +35,6 @@ projection:
   mean_bound: 0.05
   cov_bound: 5.0e-3
   bounds_per_action_dim: false
+  mean_bound_reference_dim: null
   entropy:
     enabled: false
