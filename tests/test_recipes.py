@@ -1084,6 +1084,33 @@ class TestTrustRegionBounds:
         )
         assert loss.projection.projection.mean_bound == 0.025
 
+    def test_mean_bound_dim_power_fitted_to_two_tasks_gives_each_its_bound(
+        self, tmp_path
+    ):
+        # preset=fast's power: 0.025 at 6 action dimensions, 0.05 at 38, bit for bit
+        power = math.log(2) / math.log(38 / 6)
+        bounds = {}
+        for action_dim in (6, 21, 38):
+            loss, _ = make_vlearn_loss(
+                tmp_path,
+                "projection.mean_bound=0.025",
+                "projection.mean_bound_reference_dim=6",
+                f"projection.mean_bound_dim_power={power!r}",
+                action_dim=action_dim,
+            )
+            bounds[action_dim] = loss.projection.projection.mean_bound
+        assert bounds[6] == 0.025 and bounds[38] == 0.05
+        assert bounds[21] == pytest.approx(0.025 * 3.5**power)
+
+    @pytest.mark.parametrize("power", ["-0.5", "1.5", "true", "half"])
+    def test_mean_bound_dim_power_must_lie_in_the_unit_interval(self, tmp_path, power):
+        with pytest.raises(ValueError, match="projection.mean_bound_dim_power="):
+            make_vlearn_loss(
+                tmp_path,
+                "projection.mean_bound_reference_dim=6",
+                f"projection.mean_bound_dim_power={power}",
+            )
+
     @pytest.mark.parametrize("reference", ["0", "2.5", "true"])
     def test_mean_bound_reference_dim_must_be_a_positive_integer(
         self, tmp_path, reference

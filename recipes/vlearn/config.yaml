@@ -85,7 +85,8 @@ projection:
   mean_bound: 0.05       # eps_mu, bound on the mean part of the distance
   cov_bound: 5.0e-3      # eps_Sigma, bound on the covariance part
   bounds_per_action_dim: false  # true: both bounds are per action dimension (x action dim), like the entropy bounds
-  mean_bound_reference_dim: null  # an action dim d0: mean_bound holds at d0 dims, x sqrt(d / d0) elsewhere; null: the same on every task
+  mean_bound_reference_dim: null  # an action dim d0: mean_bound holds at d0 dims, x (d / d0)^mean_bound_dim_power at d; null: the same on every task
+  mean_bound_dim_power: 0.5  # with mean_bound_reference_dim: 0 a fixed bound, 0.5 its square root, 1 linear in the action dim
   entropy:               # TRPL's entropy control after the projection (SPEC §5); bounds in nats per action dim
     enabled: false
     target: -0.5         # final bound beta (x action dim); -0.5 nats is a std of about 0.15

@@ -155,16 +155,16 @@ def _bounds_per_action_dim(p: DictConfig) -> bool:
     )
 
 
-def _mean_bound_sqrt_scale(p: DictConfig, action_dim: int) -> float:
-    """``projection.mean_bound_reference_dim``: ``mean_bound`` holds at that many action
-    dimensions and scales with the square root of the ratio elsewhere.
+def _mean_bound_dim_scale(p: DictConfig, action_dim: int) -> float:
+    """``projection.mean_bound_reference_dim`` d0 and ``mean_bound_dim_power`` q: the mean
+    bound is ``mean_bound`` at d0 action dimensions and ``mean_bound * (d / d0) ** q`` at d.
 
     The mean part of the KL, 1/2 sum_i (dmu_i / sigma_i)^2, grows with the action dimension
-    d, so a fixed bound shrinks each dimension's step as d^(-1/2) and a per-dimension bound
-    (``bounds_per_action_dim``) not at all; sqrt(d / d0) lies between, d^(-1/4). Measured
-    (docs/RESULTS.md, rules 177-190): the 6-D tasks prefer 0.025, dog-stand (38-D) neither
-    0.025 nor the per-dimension 0.158 but 0.05; the square root is an interpolation of those
-    points, not derived.
+    d, so a fixed bound (q = 0) shrinks each dimension's step as d^(-1/2) and a
+    per-dimension bound (q = 1, ``bounds_per_action_dim``) not at all; q between them
+    shrinks it as d^((q - 1) / 2). Measured (docs/RESULTS.md, rules 177-194): the 6-D tasks
+    prefer 0.025, dog-stand (38-D) 0.05, where q = 1/2 (0.0629) and q = 1 (0.158) hurt;
+    preset=fast's q = ln 2 / ln(38 / 6) is fitted to those two points, not derived.
     """
     reference = p.get("mean_bound_reference_dim")
     if reference is None:
@@ -176,14 +176,21 @@ def _mean_bound_sqrt_scale(p: DictConfig, action_dim: int) -> float:
         "the action dimension at which projection.mean_bound holds (e.g. 6), or null "
         "for the same mean bound on every task",
     )
+    power = p.get("mean_bound_dim_power", 0.5)
+    is_number = isinstance(power, (int, float)) and not isinstance(power, bool)
+    if not (is_number and 0 <= power <= 1):
+        raise ValueError(
+            f"projection.mean_bound_dim_power={power!r}: expected a number in [0, 1], the "
+            "power of (action dim / projection.mean_bound_reference_dim) that scales the "
+            "mean bound (0: the same bound on every task, 0.5: its square root, 1: linear)."
+        )
     if _bounds_per_action_dim(p):
         raise ValueError(
             f"projection.mean_bound_reference_dim={reference} with "
             "projection.bounds_per_action_dim=true: both scale the mean bound with the "
-            "action dimension (square root and linear); set one of them, the other to "
-            "null / false."
+            "action dimension; set one of them, the other to null / false."
         )
-    return math.sqrt(action_dim / reference)
+    return (action_dim / reference) ** power
 
 
 def make_loss_module(
@@ -203,7 +210,7 @@ def make_loss_module(
         scale = action_dim if _bounds_per_action_dim(p) else 1
         projection = TRPLProjection(
             p.kind,
-            p.mean_bound * scale * _mean_bound_sqrt_scale(p, action_dim),
+            p.mean_bound * scale * _mean_bound_dim_scale(p, action_dim),
             p.cov_bound * scale,
             cov_type="diag",
             entropy_control=make_entropy_control(cfg, action_dim),

@@ -36,5 +36,6 @@ projection:
   cov_bound: 5.0e-3
   bounds_per_action_dim: false
   mean_bound_reference_dim: null
+  mean_bound_dim_power: 0.5
   entropy:
     enabled: false
