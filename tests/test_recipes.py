@@ -706,6 +706,7 @@ class TestPresets:
         assert self.get(fast, "replay_buffer.slice_len") == 8
         assert self.get(fast, "network.state_dependent_std") is False
         assert self.get(fast, "optim.actor_lr") == 1.0e-4
+        assert self.get(fast, "projection.mean_bound_reference_dim") == 6
         override = self.compose_preset("preset=fast", "loss.old_policy_tau=0.01")
         assert self.get(override, "loss.old_policy_tau") == 0.01
 
@@ -1083,6 +1084,13 @@ class TestTrustRegionBounds:
             action_dim=6,
         )
         assert loss.projection.projection.mean_bound == 0.025
+
+    @pytest.mark.parametrize("action_dim, bound", [(6, 0.025), (38, 0.05)])
+    def test_fast_preset_gives_six_and_38_dimensions_their_measured_mean_bounds(
+        self, tmp_path, action_dim, bound
+    ):
+        loss, _ = make_vlearn_loss(tmp_path, "preset=fast", action_dim=action_dim)
+        assert loss.projection.projection.mean_bound == bound
 
     def test_mean_bound_dim_power_fitted_to_two_tasks_gives_each_its_bound(
         self, tmp_path
