@@ -1128,7 +1128,7 @@ class TestTrustRegionBounds:
                 tmp_path, f"projection.mean_bound_reference_dim={reference}"
             )
 
-    def test_mean_bound_cannot_scale_both_by_square_root_and_linearly(self, tmp_path):
+    def test_mean_bound_cannot_scale_both_by_a_power_and_linearly(self, tmp_path):
         with pytest.raises(ValueError, match="bounds_per_action_dim=true"):
             make_vlearn_loss(
                 tmp_path,

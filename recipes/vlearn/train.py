@@ -12,8 +12,6 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
-import math
-
 import hydra
 import torch
 from omegaconf import DictConfig
