@@ -65,6 +65,7 @@ from recipes.common.options import (  # noqa: E402
     require_bool,
     require_count,
     require_polyak_rate,
+    require_unit_interval,
 )
 
 __all__ = [
@@ -90,6 +91,7 @@ __all__ = [
     "require_bool",
     "require_count",
     "require_polyak_rate",
+    "require_unit_interval",
     "restore_checkpoint",
     "save_checkpoint",
     "train",

@@ -26,6 +26,16 @@ def require_count(name: str, value, minimum: int, meaning: str) -> int:
     return value
 
 
+def require_unit_interval(name: str, value, meaning: str) -> float:
+    """``value`` of the option ``name``, a number in [0, 1], or an error naming it and
+    ``meaning`` (what the number does): hydra reads ``true`` as a bool, ``half`` as a
+    string."""
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (is_number and 0 <= value <= 1):
+        raise ValueError(f"{name}={value!r}: expected a number in [0, 1], {meaning}.")
+    return value
+
+
 def require_polyak_rate(name: str, value, moves: str) -> float:
     """``value`` of the Polyak rate ``name`` (``target <- target + rate (online -
     target)``), or an error naming it and what ``moves``: 0 would freeze the target at its

@@ -30,6 +30,7 @@ from recipes.common import (
     require_bool,
     require_count,
     require_polyak_rate,
+    require_unit_interval,
     train,
 )
 
@@ -174,14 +175,12 @@ def _mean_bound_dim_scale(p: DictConfig, action_dim: int) -> float:
         "the action dimension at which projection.mean_bound holds (e.g. 6), or null "
         "for the same mean bound on every task",
     )
-    power = p.get("mean_bound_dim_power", 0.5)
-    is_number = isinstance(power, (int, float)) and not isinstance(power, bool)
-    if not (is_number and 0 <= power <= 1):
-        raise ValueError(
-            f"projection.mean_bound_dim_power={power!r}: expected a number in [0, 1], the "
-            "power of (action dim / projection.mean_bound_reference_dim) that scales the "
-            "mean bound (0: the same bound on every task, 0.5: its square root, 1: linear)."
-        )
+    power = require_unit_interval(
+        "projection.mean_bound_dim_power",
+        p.get("mean_bound_dim_power", 0.5),
+        "the power of (action dim / projection.mean_bound_reference_dim) that scales the "
+        "mean bound (0: the same bound on every task, 0.5: its square root, 1: linear)",
+    )
     if _bounds_per_action_dim(p):
         raise ValueError(
             f"projection.mean_bound_reference_dim={reference} with "
@@ -291,10 +290,7 @@ def make_pessimism_adaptation(cfg: DictConfig, loss: VLearnLoss):
         "the step of loss.ensemble_pessimism toward the critics' unbiased value after "
         "each training episode (0: it stays as set)"
     )
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 <= rate <= 1:
-        raise ValueError(
-            f"loss.ensemble_pessimism_rate={rate!r}: expected a number in [0, 1], {meaning}."
-        )
+    rate = require_unit_interval("loss.ensemble_pessimism_rate", rate, meaning)
     if rate == 0:
         return None
     if lc.ensemble_pessimism is None:
