@@ -27,6 +27,7 @@ from torchrl_vlearn.modules import ResidualBlock
 from torchrl_vlearn.objectives import VLearnLoss
 import yaml
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 from recipes import common
 from recipes.common import loop, networks, provenance
 from recipes.common import CheckpointError
@@ -369,9 +370,13 @@ class TestCheckpoint:
             sac_train.main(make_cfg("sac", tmp_path, f"resume={broken}"))
         with pytest.raises(CheckpointError, match="written by the 'sac' recipe"):
             vlearn_train.main(make_cfg("vlearn", tmp_path, f"resume={ckpt}"))
+        # a network change let through on purpose still has to fit the saved weights
+        allow = "resume_allow_changes=[network.hidden_sizes]"
         with pytest.raises(CheckpointError, match="does not fit this config"):
             sac_train.main(
-                make_cfg("sac", tmp_path, f"resume={ckpt}", "network.hidden_sizes=[16]")
+                make_cfg(
+                    "sac", tmp_path, f"resume={ckpt}", "network.hidden_sizes=[16]", allow
+                )
             )
         with pytest.raises(CheckpointError, match="no such checkpoint"):
             sac_train.main(make_cfg("sac", tmp_path, f"resume={tmp_path / 'nope.pt'}"))
@@ -391,6 +396,103 @@ class TestCheckpoint:
         (tmp_path / "config.yaml").write_text("algorithm: sac\n")
         with pytest.raises(CheckpointError, match="written by the 'vlearn' recipe"):
             common.load_run_checkpoint(tmp_path)
+
+
+class TestResumeConfig:
+    """A resume continues the run it names: options that define the run must match the
+    checkpoint's config (a preset changed since, a forgotten override), unless named in
+    ``resume_allow_changes``; length, logging, checkpoints and device may change."""
+
+    @staticmethod
+    def saved(tmp_path, *overrides):
+        return OmegaConf.to_container(
+            make_cfg("vlearn", tmp_path, *overrides), resolve=True
+        )
+
+    @staticmethod
+    def check(saved, tmp_path, *overrides, defaults=None):
+        cfg = make_cfg("vlearn", tmp_path, *overrides)
+        common.check_resume_config(saved, cfg, "last.pt", defaults)
+
+    def test_a_changed_option_is_refused_with_the_runs_value(self, tmp_path):
+        saved = self.saved(tmp_path)
+        with pytest.raises(CheckpointError) as err:
+            self.check(saved, tmp_path, "projection.mean_bound=0.025", "loss.gamma=0.9")
+        message = str(err.value)
+        assert "projection.mean_bound: 0.05 in the run, 0.025 now" in message
+        assert "loss.gamma: 0.99 in the run, 0.9 now" in message
+        # in the config's order
+        assert "resume with loss.gamma=0.99 projection.mean_bound=0.05," in message
+        assert "resume_allow_changes=[loss.gamma,projection.mean_bound]" in message
+
+    def test_another_preset_is_refused(self, tmp_path):
+        with pytest.raises(CheckpointError, match="network.architecture: mlp in the run"):
+            self.check(self.saved(tmp_path), tmp_path, "preset=fast")
+
+    def test_length_logging_checkpoints_and_device_may_change(self, tmp_path):
+        self.check(
+            self.saved(tmp_path),
+            tmp_path / "elsewhere",  # another logger.run_dir
+            "collector.total_frames=5000",
+            "checkpoint.every_frames=1000",
+            "logger.backend=none",
+            "device=cuda",
+            "num_threads=2",
+            "compile.enabled=true",
+            "resume=last.pt",
+        )
+
+    def test_named_options_may_change_on_purpose(self, tmp_path):
+        saved = self.saved(tmp_path)
+        self.check(
+            saved, tmp_path, "optim.actor_lr=1e-4", "resume_allow_changes=[optim.actor_lr]"
+        )
+        # a section name lets its every option change
+        self.check(saved, tmp_path, "loss.gamma=0.9", "resume_allow_changes=[loss]")
+        with pytest.raises(CheckpointError, match="loss.gamma"):
+            self.check(
+                saved, tmp_path, "loss.gamma=0.9", "resume_allow_changes=[optim.actor_lr]"
+            )
+
+    def test_allowing_an_option_that_does_not_exist_is_an_error(self, tmp_path):
+        with pytest.raises(ValueError, match="optim.actor_lrr: not options"):
+            self.check(
+                self.saved(tmp_path), tmp_path, "resume_allow_changes=[optim.actor_lrr]"
+            )
+
+    def test_an_option_the_checkpoint_predates_is_compared_with_its_default(
+        self, tmp_path
+    ):
+        saved = self.saved(tmp_path)
+        del saved["projection"]["mean_bound_reference_dim"]  # written before it existed
+        defaults = OmegaConf.to_container(OmegaConf.load(vlearn_train.CONFIG_FILE))
+        assert defaults["projection"]["mean_bound_reference_dim"] is None
+        self.check(saved, tmp_path, defaults=defaults)
+        with pytest.raises(
+            CheckpointError, match="mean_bound_reference_dim: null in the run .its default"
+        ):
+            self.check(
+                saved, tmp_path, "projection.mean_bound_reference_dim=6", defaults=defaults
+            )
+        # without the recipe's defaults there is nothing to compare it with
+        self.check(saved, tmp_path, "projection.mean_bound_reference_dim=6")
+
+    def test_a_refused_resume_writes_nothing_into_the_run(self, tmp_path):
+        """End to end: the recipe's CLI entry point, a real checkpoint."""
+        vlearn_train.main(make_cfg("vlearn", tmp_path))
+        run_dir = tmp_path / "vlearn"
+        ckpt = run_dir / "checkpoints" / "last.pt"
+        before = ckpt.read_bytes()
+        resume = (f"resume={ckpt}", "collector.total_frames=1200")
+        with pytest.raises(CheckpointError, match="optim.actor_lr: 0.0003 in the run"):
+            vlearn_train.main(make_cfg("vlearn", tmp_path, *resume, "optim.actor_lr=1e-4"))
+        assert not (run_dir / "config_resume.yaml").exists()
+        assert ckpt.read_bytes() == before
+        allow = ("optim.actor_lr=1e-4", "resume_allow_changes=[optim.actor_lr]")
+        assert vlearn_train.main(make_cfg("vlearn", tmp_path, *resume, *allow))[
+            "frames"
+        ] == 1200
+        assert OmegaConf.load(run_dir / "config_resume.yaml").optim.actor_lr == 1e-4
 
 
 class TestLogging:

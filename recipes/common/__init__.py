@@ -34,6 +34,7 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
 
 from recipes.common.checkpoints import (
     CheckpointError,
+    check_resume_config,
     last_checkpoint_path,
     load_checkpoint,
     load_run_checkpoint,
@@ -71,6 +72,7 @@ from recipes.common.options import (  # noqa: E402
 __all__ = [
     "Agent",
     "CheckpointError",
+    "check_resume_config",
     "OptimizerGroup",
     "evaluate",
     "evaluate_with_values",

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 CHECKPOINT_VERSION = 1
 
@@ -114,3 +114,110 @@ def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
+
+
+# What may change when a run is resumed: where it runs, how long, how it logs and saves.
+# Everything else defines the run; a resume launched with other values (a preset that
+# changed since, a forgotten override) would continue it silently as another experiment.
+RESUME_MAY_CHANGE = (
+    "resume",
+    "resume_allow_changes",
+    "algorithm",  # the label; load_checkpoint already matches it
+    "collector.total_frames",
+    "collector.device",
+    "replay_buffer.device",
+    "device",
+    "num_threads",
+    "flush_denormal",
+    "compile",
+    "logger",
+    "checkpoint",
+)
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _covered(key: str, prefixes) -> bool:
+    return any(key == p or key.startswith(f"{p}.") for p in prefixes)
+
+
+def check_resume_config(
+    saved: dict | None, cfg: DictConfig, path, defaults: dict | None = None
+) -> None:
+    """Refuse a resume whose config differs from the run's, naming each key.
+
+    ``saved`` is the config the checkpoint was written under; ``cfg`` the launching one.
+    Keys in :data:`RESUME_MAY_CHANGE` and in ``cfg.resume_allow_changes`` may differ. A key
+    the checkpoint predates (an option added since) is compared with ``defaults``, the
+    recipe's own ``config.yaml``: new options default to the behaviour before them, so that
+    is what the run trained with; without ``defaults`` such keys are not compared.
+
+    Raises:
+        CheckpointError: some keys differ; the message gives the run's values to resume
+            with, and ``resume_allow_changes`` to change them on purpose.
+        ValueError: ``resume_allow_changes`` is not a list of option names.
+    """
+    launched = _flatten(OmegaConf.to_container(cfg, resolve=True))
+    allowed = cfg.get("resume_allow_changes") or []
+    if not OmegaConf.is_list(allowed) and not isinstance(allowed, list):
+        raise ValueError(
+            f"resume_allow_changes={allowed!r}: expected a list of option names, "
+            "e.g. [optim.actor_lr]."
+        )
+    unknown = [k for k in allowed if not _covered_by_options(str(k), launched)]
+    if unknown:
+        raise ValueError(
+            f"resume_allow_changes names {', '.join(map(str, unknown))}: not options of "
+            "this recipe (a dotted key such as optim.actor_lr or a section such as loss)."
+        )
+    if saved is None:  # a checkpoint older than configs in checkpoints
+        return
+    saved = _flatten(saved)
+    fallback = _flatten(defaults) if defaults else {}
+    changed = []
+    for key, value in launched.items():
+        if _covered(key, RESUME_MAY_CHANGE) or _covered(key, allowed):
+            continue
+        if key in saved:
+            was, origin = saved[key], "the run"
+        elif key in fallback:
+            was, origin = fallback[key], "the run (its default: the run predates it)"
+        else:
+            continue
+        if was != value:
+            changed.append((key, was, value, origin))
+    if changed:
+        lines = "\n".join(
+            f"  {key}: {_yaml(was)} in {origin}, {_yaml(now)} now"
+            for key, was, now, origin in changed
+        )
+        keep = " ".join(f"{key}={_yaml(was)}" for key, was, _, _ in changed)
+        keys = ",".join(key for key, *_ in changed)
+        raise CheckpointError(
+            f"resume={str(path)!r}: this launch differs from the run it resumes in "
+            f"{len(changed)} option(s):\n{lines}\nA resume continues the same run: resume "
+            f"with {keep}, or change them on purpose with resume_allow_changes=[{keys}]."
+        )
+
+
+def _covered_by_options(name: str, launched: dict) -> bool:
+    return any(_covered(key, (name,)) for key in launched)
+
+
+def _yaml(value) -> str:
+    """A value as it is written on hydra's command line."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list):
+        return "[" + ",".join(_yaml(v) for v in value) + "]"
+    return str(value)

@@ -35,6 +35,7 @@ from torchrl_vlearn.modules import (
 from recipes.common.checkpoints import (
     CHECKPOINT_VERSION,
     CheckpointError,
+    check_resume_config,
     last_checkpoint_path,
     load_checkpoint,
     load_module_state,
@@ -364,13 +365,17 @@ def _subnormals_flushed(enabled: bool):
 
 
 def train(
-    cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]
+    cfg: DictConfig,
+    make_agent: Callable[[DictConfig, int, object], Agent],
+    config_file: str | Path | None = None,
 ) -> dict:
     """Train, evaluate and checkpoint; returns the run summary (also ``summary.json``).
 
     Args:
         cfg: the recipe config (see ``recipes/*/config.yaml``).
         make_agent: ``(cfg, obs_dim, action_spec) -> Agent``, the recipe's only part.
+        config_file: the recipe's ``config.yaml``. A resume compares the options its
+            checkpoint predates with their defaults there (:func:`check_resume_config`).
     """
     flush = require_bool(
         "flush_denormal",
@@ -378,11 +383,13 @@ def train(
         "true (flush subnormal floats to zero on the CPU) or false",
     )
     with _subnormals_flushed(flush):
-        return _train(cfg, make_agent)
+        return _train(cfg, make_agent, config_file)
 
 
 def _train(
-    cfg: DictConfig, make_agent: Callable[[DictConfig, int, object], Agent]
+    cfg: DictConfig,
+    make_agent: Callable[[DictConfig, int, object], Agent],
+    config_file: str | Path | None,
 ) -> dict:
     _check_counts(cfg)
     updates_per_batch = _updates_per_batch(cfg)  # checked before anything is built
@@ -394,6 +401,11 @@ def _train(
     resume_state = (
         load_checkpoint(cfg.resume, algorithm=algorithm) if cfg.resume else None
     )
+    if resume_state:
+        defaults = (
+            OmegaConf.to_container(OmegaConf.load(config_file)) if config_file else None
+        )
+        check_resume_config(resume_state.get("config"), cfg, cfg.resume, defaults)
     device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)

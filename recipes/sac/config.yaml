@@ -9,6 +9,7 @@ algorithm: sac     # recipe name, checked against a checkpoint on resume
 seed: 0            # seeds torch/numpy/python, the training envs (seed, seed+1, ...) and eval (seed+10000)
 device: cpu        # training device; empty string: cuda if available, else cpu
 resume: null       # path to a checkpoint (run_dir/checkpoints/last.pt) to continue that run
+resume_allow_changes: []  # options a resume may change on purpose, e.g. [optim.actor_lr]; the others must match the run's
 num_threads: 1     # torch CPU threads; 1 resists slowdowns on a shared machine; null: torch's default
 flush_denormal: true  # flush subnormal floats to zero on CPU: late-training matmuls stay fast (docs/recipes.md)
 

@@ -13,6 +13,7 @@ Usage (from the repository root)::
 from __future__ import annotations
 
 from functools import partial
+from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
@@ -100,9 +101,13 @@ def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
     return Agent(actor, loss, target_updater, make_optimizers(cfg, loss))
 
 
+# the defaults a resume compares the options its checkpoint predates with
+CONFIG_FILE = Path(__file__).with_name("config.yaml")
+
+
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
 def main(cfg: DictConfig) -> dict:
-    return train(cfg, make_agent)
+    return train(cfg, make_agent, CONFIG_FILE)
 
 
 if __name__ == "__main__":

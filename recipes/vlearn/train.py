@@ -12,6 +12,8 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import hydra
 import torch
 from omegaconf import DictConfig
@@ -331,9 +333,13 @@ def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
     )
 
 
+# the defaults a resume compares the options its checkpoint predates with
+CONFIG_FILE = Path(__file__).with_name("config.yaml")
+
+
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
 def main(cfg: DictConfig) -> dict:
-    return train(cfg, make_agent)
+    return train(cfg, make_agent, CONFIG_FILE)
 
 
 if __name__ == "__main__":
