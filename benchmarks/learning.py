@@ -3,7 +3,9 @@
 Runs the recipes one after another (or ``--jobs`` at a time) for a fixed frame budget and
 several seeds, each into ``<results>/<algo>_<task>_s<seed>/``. A finished run (its
 ``DONE`` marker exists) is skipped; an interrupted one resumes exactly from its checkpoint
-(which keeps the replay buffer's filled rows). Then
+(which keeps the replay buffer's filled rows) with the same overrides: a resume whose
+run-defining options differ from the checkpoint's config is refused, naming them (a preset
+changed since, an override left off). Then
 the plot command aggregates the results directory (IQM curves with 95% bootstrap bands and
 a markdown table)::
 
