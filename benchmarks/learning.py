@@ -159,7 +159,8 @@ def archive_unfinished(run_dir: Path, args) -> None:
 def archive_run(run_dir: Path, archive: Path, partial: bool = False) -> Path:
     """Copy what the plot and diagnostics commands read (``config.yaml``, ``eval.csv``,
     ``scalars/``) and what the run was made with (``versions.yaml``, absent in runs made
-    before it was written) to :func:`archived_path`: a few hundred kB that can be
+    before it was written; a resumed part's ``config_resume.yaml`` and
+    ``versions_resume.yaml``) to :func:`archived_path`: a few hundred kB that can be
     committed, where the run directory itself (checkpoints with the replay buffer,
     videos) cannot. ``partial``: the run has not finished; a ``PARTIAL`` file says so
     (the plot warns about such runs), and the finished run's archive replaces it."""
@@ -169,7 +170,7 @@ def archive_run(run_dir: Path, archive: Path, partial: bool = False) -> Path:
     target.mkdir(parents=True)
     for name in ("config.yaml", "eval.csv"):
         shutil.copy2(run_dir / name, target / name)
-    for name in ("versions.yaml", "versions_resume.yaml"):
+    for name in ("versions.yaml", "config_resume.yaml", "versions_resume.yaml"):
         if (run_dir / name).exists():
             shutil.copy2(run_dir / name, target / name)
     if (run_dir / "scalars").exists():  # a partial run may not have logged yet

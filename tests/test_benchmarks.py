@@ -345,16 +345,18 @@ def test_archived_runs_of_two_results_directories_do_not_overwrite_each_other(tm
 
 
 def test_archive_keeps_the_runs_versions_when_it_has_them(tmp_path):
-    """``versions.yaml`` (and a resume's ``versions_resume.yaml``) travel with the run;
-    runs made before it was written still archive."""
+    """``versions.yaml`` (and a resumed part's ``config_resume.yaml`` and
+    ``versions_resume.yaml``) travel with the run; runs made before it was written still
+    archive."""
     learning = import_benchmark("learning")
-    for name, files in (("new_s0", ("versions.yaml", "versions_resume.yaml")), ("old_s0", ())):
+    resumed = ("versions.yaml", "config_resume.yaml", "versions_resume.yaml")
+    for name, files in (("new_s0", resumed), ("old_s0", ())):
         run_dir = tmp_path / "results" / name
         (run_dir / "scalars").mkdir(parents=True)
         for kept in ("config.yaml", "eval.csv", *files):
             (run_dir / kept).write_text(kept)
         archived = learning.archive_run(run_dir, tmp_path / "archive")
-        for optional in ("versions.yaml", "versions_resume.yaml"):
+        for optional in resumed:
             assert (archived / optional).exists() == (optional in files)
 
 

@@ -29,9 +29,9 @@ projection:
   # The trust region's mean bound by action dimension d: 0.025 * (d / 6)^0.3755, which is
   # 0.025 on the 6-D tasks and 0.05 (SPEC's) on dog-stand's 38 dimensions, bit for bit, the
   # best measured on each (0.040 on humanoid-stand's 21, where no bound was compared). Added
-  # 2026-12-25 by a rule that could not fail (docs/RESULTS.md, rules 194-195; a test that
-  # can is due): 0.025 is level on walker-walk over six seeds with the higher IQM, ahead on
-  # cheetah-run at 100k and 200k frames over seeds 0-2; on dog-stand 0.025, 0.0629 and 0.158
+  # 2026-12-25 by a rule that could not fail, kept by one that could (docs/RESULTS.md, rules
+  # 194-195): 0.025 is level on walker-walk over six seeds with the higher IQM, ahead on
+  # cheetah-run at 200k frames over six seeds, narrowly; on dog-stand 0.025, 0.0629 and 0.158
   # all lose to 0.05. A power fitted to those two points, not derived.
   mean_bound: 0.025
   mean_bound_reference_dim: 6
