@@ -27,6 +27,7 @@ from numbers import Real
 
 import numpy as np
 
+from torchrl_vlearn.config_keys import flatten, under
 from torchrl_vlearn.plot import (
     aligned_returns,
     bootstrap_ci,
@@ -57,30 +58,17 @@ def config_value(cfg: dict, key: str):
     return node
 
 
-def _flatten(cfg, prefix: str = "") -> dict[str, object]:
-    if not isinstance(cfg, dict):
-        return {prefix: tuple(cfg) if isinstance(cfg, list) else cfg}
-    leaves = {}
-    for name, value in cfg.items():
-        leaves.update(_flatten(value, f"{prefix}.{name}" if prefix else name))
-    return leaves
-
-
-def _ignored(key: str, ignore: tuple[str, ...]) -> bool:
-    return any(key == i or key.startswith(i + ".") for i in ignore)
-
-
 def differing_keys(
     configs: list[dict], ignore: tuple[str, ...] = ()
 ) -> tuple[list[str], list[str]]:
     """``(differ, partial)``: the dotted keys that every config has but not with one value,
     and those that only some configs have; keys at or under ``ignore`` and
     ``ALWAYS_IGNORED`` are left out."""
-    flat = [_flatten(cfg) for cfg in configs]
+    flat = [flatten(cfg) for cfg in configs]
     keys = set().union(*flat)
     skip = ALWAYS_IGNORED + tuple(ignore)
     differ, partial = [], []
-    for key in sorted(k for k in keys if not _ignored(k, skip)):
+    for key in sorted(k for k in keys if not under(k, skip)):
         if not all(key in f for f in flat):
             partial.append(key)
         elif len({repr(f[key]) for f in flat}) > 1:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl_vlearn.config_keys import flatten, under
 
 CHECKPOINT_VERSION = 1
 
@@ -135,20 +136,6 @@ RESUME_MAY_CHANGE = (
 )
 
 
-def _flatten(tree: dict, prefix: str = "") -> dict:
-    flat = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            flat.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = value
-    return flat
-
-
-def _covered(key: str, prefixes) -> bool:
-    return any(key == p or key.startswith(f"{p}.") for p in prefixes)
-
-
 def check_resume_config(
     saved: dict | None, cfg: DictConfig, path, defaults: dict | None = None
 ) -> None:
@@ -165,14 +152,14 @@ def check_resume_config(
             with, and ``resume_allow_changes`` to change them on purpose.
         ValueError: ``resume_allow_changes`` is not a list of option names.
     """
-    launched = _flatten(OmegaConf.to_container(cfg, resolve=True))
+    launched = flatten(OmegaConf.to_container(cfg, resolve=True))
     allowed = cfg.get("resume_allow_changes") or []
     if not OmegaConf.is_list(allowed) and not isinstance(allowed, list):
         raise ValueError(
             f"resume_allow_changes={allowed!r}: expected a list of option names, "
             "e.g. [optim.actor_lr]."
         )
-    unknown = [k for k in allowed if not _covered_by_options(str(k), launched)]
+    unknown = [k for k in allowed if not any(under(key, (k,)) for key in launched)]
     if unknown:
         raise ValueError(
             f"resume_allow_changes names {', '.join(map(str, unknown))}: not options of "
@@ -180,11 +167,11 @@ def check_resume_config(
         )
     if saved is None:  # a checkpoint older than configs in checkpoints
         return
-    saved = _flatten(saved)
-    fallback = _flatten(defaults) if defaults else {}
+    saved = flatten(saved)
+    fallback = flatten(defaults) if defaults else {}
     changed = []
     for key, value in launched.items():
-        if _covered(key, RESUME_MAY_CHANGE) or _covered(key, allowed):
+        if under(key, RESUME_MAY_CHANGE) or under(key, allowed):
             continue
         if key in saved:
             was, origin = saved[key], "the run"
@@ -208,16 +195,12 @@ def check_resume_config(
         )
 
 
-def _covered_by_options(name: str, launched: dict) -> bool:
-    return any(_covered(key, (name,)) for key in launched)
-
-
 def _yaml(value) -> str:
     """A value as it is written on hydra's command line."""
     if value is None:
         return "null"
     if isinstance(value, bool):
         return str(value).lower()
-    if isinstance(value, list):
+    if isinstance(value, (list, tuple)):  # flatten gives lists as tuples
         return "[" + ",".join(_yaml(v) for v in value) + "]"
     return str(value)
