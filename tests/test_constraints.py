@@ -4,7 +4,6 @@ a run records."""
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -12,6 +11,8 @@ from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
 from recipes.common import provenance
+
+tomllib = pytest.importorskip("tomllib", reason="tomllib is in the standard library from 3.11")
 
 ROOT = Path(__file__).resolve().parents[1]
 # Optional, and installed in an environment of its own (it pins gymnasium<1.3).
