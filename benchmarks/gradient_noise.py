@@ -35,49 +35,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from recipes.common import (  # noqa: E402
-    load_run_checkpoint,
-    make_environment,
-    make_observation_norm,
-    make_replay_buffer,
-    normalize_transitions,
-    restore_checkpoint,
-)
-
-
-def _recipe(cfg):
-    """The recipe module whose ``make_agent`` built the checkpointed run."""
-    if "projection" in cfg:  # only Vlearn's config has a trust region
-        from recipes.vlearn import train
-    else:
-        from recipes.sac import train
-    return train
-
-
-def load_run(run_dir: Path):
-    """Agent, replay buffer and observation norm of ``run_dir``'s last checkpoint."""
-    path, state = load_run_checkpoint(run_dir)
-    cfg = OmegaConf.create(state["config"])
-    if state.get("replay_buffer") is None:
-        raise ValueError(
-            f"{path} was saved without its replay buffer (checkpoint.replay_buffer=false): "
-            "the gradient noise needs the run's own transitions. Rerun with "
-            "checkpoint.replay_buffer=true."
-        )
-    env = make_environment(cfg.env)
-    obs_dim = env.observation_spec["observation"].shape[-1]
-    agent = _recipe(cfg).make_agent(cfg, obs_dim, env.action_spec_unbatched)
-    env.close()
-    obs_norm = make_observation_norm(cfg.network, obs_dim, "cpu")
-    replay_buffer = make_replay_buffer(
-        cfg.replay_buffer, batch_size=cfg.optim.batch_size, device="cpu"
-    )
-    counters = restore_checkpoint(agent, replay_buffer, state, path, obs_norm)
-    return cfg, agent, replay_buffer, obs_norm, counters.frames
+from recipes.common import normalize_transitions  # noqa: E402
+from recipes.common.trained import load_trained_run  # noqa: E402
 
 
 def batch_gradients(agent, replay_buffer, obs_norm, batch_size: int, count: int):
@@ -166,10 +128,11 @@ def _statistics(small: torch.Tensor, big: torch.Tensor, b_small, b_big, rng) -> 
 def measure(
     run_dir: Path, b_small: int, b_big: int, count: int, seed: int
 ) -> list[dict]:
-    cfg, agent, replay_buffer, obs_norm, frames = load_run(run_dir)
+    run = load_trained_run(run_dir, replay_buffer=True)
+    cfg, agent, frames = run.cfg, run.agent, run.frames
     torch.manual_seed(seed)
-    small = batch_gradients(agent, replay_buffer, obs_norm, b_small, count)
-    big = batch_gradients(agent, replay_buffer, obs_norm, b_big, count)
+    small = batch_gradients(agent, run.replay_buffer, run.obs_norm, b_small, count)
+    big = batch_gradients(agent, run.replay_buffer, run.obs_norm, b_big, count)
     rng = np.random.default_rng(seed)
     rows = []
     for group in agent.groups:

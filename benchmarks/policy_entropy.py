@@ -20,16 +20,11 @@ import sys
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recipes.common import (  # noqa: E402
-    load_run_checkpoint,
-    make_environment,
-    make_observation_norm,
-)
-from recipes.common.networks import make_actor  # noqa: E402
+from recipes.common import make_environment  # noqa: E402
+from recipes.common.trained import load_trained_run  # noqa: E402
 from torchrl_vlearn.modules import gaussian_entropy  # noqa: E402
 
 
@@ -39,17 +34,11 @@ def policy_entropy(
     """Mean pre-squash and squashed entropy over ``steps`` states of one stochastic play
     of ``run_dir``'s last checkpoint, and the std's min / median / max over states and
     dimensions."""
-    _, state = load_run_checkpoint(run_dir)
-    cfg = OmegaConf.create(state["config"])
+    run = load_trained_run(run_dir)
+    cfg, actor, norm = run.cfg, run.agent.actor, run.obs_norm
     torch.manual_seed(seed)
     env = make_environment(cfg.env)
     env.set_seed(seed)
-    obs_dim = env.observation_spec["observation"].shape[-1]
-    actor = make_actor(cfg.network, obs_dim, env.action_spec_unbatched)
-    actor.load_state_dict(state["actor"])
-    norm = make_observation_norm(cfg.network, obs_dim, "cpu")
-    if norm is not None:
-        norm.load_state_dict(state["observation_norm"])
 
     gaussian, squashed, stds = [], [], []
     td = env.reset()

@@ -11,6 +11,8 @@ its optimisers; everything else lives here once, one module per concept:
 - ``evaluation``: deterministic evaluation episodes;
 - ``checkpoints``: atomic checkpoints, resumed with ``resume=<path>``;
 - ``provenance``: package versions and git commit, ``versions.yaml`` in each run directory;
+- ``trained``: a run's agent rebuilt from its last checkpoint, to evaluate or analyse it;
+- ``video``: one evaluation episode rendered to a GIF or MP4;
 - ``loop``: the training loop itself, which reads
 
       collect -> extend -> update -> log -> evaluate -> checkpoint
@@ -27,7 +29,8 @@ import ctypes.util
 import os
 
 # dm_control picks an OpenGL backend on import and warns through glfw when there is no
-# display. We never render, so headless machines get EGL when it exists, else no renderer.
+# display. Only videos render (recipes/evaluate.py), so headless machines get EGL when it
+# exists, else no renderer.
 # Set here, before any submodule can import dm_control.
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "disable"

@@ -20,7 +20,7 @@ from torchrl.envs import (
 ENV_LIBRARIES = ("dm_control", "gymnasium", "myosuite")
 
 
-def _dm_control_env(name: str, device: str) -> TransformedEnv:
+def _dm_control_env(name: str, device: str, pixels: bool) -> TransformedEnv:
     from dm_control import suite
     from torchrl.envs import DMControlEnv
 
@@ -31,13 +31,15 @@ def _dm_control_env(name: str, device: str) -> TransformedEnv:
             f"env.name={name!r} is not a dm_control task; write it as 'domain-task', "
             f"one of: {', '.join(valid)}."
         )
-    env = DMControlEnv(domain, task, device=device)
+    env = DMControlEnv(
+        domain, task, device=device, from_pixels=pixels, pixels_only=False
+    )
     # dm_control observations are a dict of float64 arrays: one float32 vector (SPEC §6).
-    obs_keys = list(env.observation_spec.keys())
+    obs_keys = [k for k in env.observation_spec.keys() if k != "pixels"]
     return TransformedEnv(env, CatTensors(in_keys=obs_keys, out_key="observation"))
 
 
-def _gym_env(name: str, device: str, prefix: str) -> TransformedEnv:
+def _gym_env(name: str, device: str, prefix: str, pixels: bool) -> TransformedEnv:
     import gymnasium
     from torchrl.envs import GymEnv
     from torchrl.envs.libs.gym import set_gym_backend
@@ -53,10 +55,12 @@ def _gym_env(name: str, device: str, prefix: str) -> TransformedEnv:
             f"{', '.join(valid)}."
         )
     with set_gym_backend("gymnasium"):
-        return TransformedEnv(GymEnv(name, device=device))
+        return TransformedEnv(
+            GymEnv(name, device=device, from_pixels=pixels, pixels_only=False)
+        )
 
 
-def _myosuite_env(name: str, device: str) -> TransformedEnv:
+def _myosuite_env(name: str, device: str, pixels: bool) -> TransformedEnv:
     try:
         import myosuite  # noqa: F401  (importing registers the myo* gymnasium ids)
     except ImportError as err:
@@ -64,23 +68,27 @@ def _myosuite_env(name: str, device: str) -> TransformedEnv:
             "env.library=myosuite needs MyoSuite: pip install -e '.[myosuite]' (it pins "
             "gymnasium<1.3, so use a separate environment if yours is newer)."
         ) from err
-    return _gym_env(name, device, prefix="myosuite")
+    return _gym_env(name, device, prefix="myosuite", pixels=pixels)
 
 
-def _make_base_env(env_cfg: DictConfig, device: str) -> TransformedEnv:
+def _make_base_env(
+    env_cfg: DictConfig, device: str, pixels: bool = False
+) -> TransformedEnv:
     if env_cfg.library == "dm_control":
-        return _dm_control_env(env_cfg.name, device)
+        return _dm_control_env(env_cfg.name, device, pixels)
     if env_cfg.library == "gymnasium":
-        return _gym_env(env_cfg.name, device, prefix="mujoco")
+        return _gym_env(env_cfg.name, device, prefix="mujoco", pixels=pixels)
     if env_cfg.library == "myosuite":
-        return _myosuite_env(env_cfg.name, device)
+        return _myosuite_env(env_cfg.name, device, pixels)
     raise ValueError(
         f"env.library={env_cfg.library!r}; choose one of {list(ENV_LIBRARIES)}."
     )
 
 
-def _make_single_env(env_cfg: DictConfig, device: str = "cpu") -> TransformedEnv:
-    env = _make_base_env(env_cfg, device)
+def _make_single_env(
+    env_cfg: DictConfig, device: str = "cpu", pixels: bool = False
+) -> TransformedEnv:
+    env = _make_base_env(env_cfg, device, pixels)
     # FrameSkip sums the reward over the repeated frames; StepCounter then counts policy
     # steps. Time limits arrive as `truncated` (never `terminated`).
     if env_cfg.action_repeat > 1:
@@ -101,6 +109,7 @@ def make_environment(
     num_envs: int = 1,
     parallel: bool = False,
     device: str = "cpu",
+    pixels: bool = False,
 ):
     """Build a (batched) environment from the ``env`` config group.
 
@@ -114,14 +123,16 @@ def make_environment(
         parallel: one process per environment (``ParallelEnv``) instead of ``SerialEnv``.
             Defaults to ``False``.
         device: environment device. Defaults to ``"cpu"``.
+        pixels: also render each step into ``"pixels"`` (``uint8``, ``[H, W, 3]``), for
+            videos; the networks still read ``"observation"``. Defaults to ``False``.
 
     Raises:
         ValueError: unknown library or environment name; the message lists valid names.
     """
     if num_envs == 1:
-        return _make_single_env(env_cfg, device)
+        return _make_single_env(env_cfg, device, pixels)
     # Validate the name here, in this process, so the error does not come from a worker.
     _make_base_env(env_cfg, device).close()
-    creator = EnvCreator(lambda: _make_single_env(env_cfg, device))
+    creator = EnvCreator(lambda: _make_single_env(env_cfg, device, pixels))
     batched = ParallelEnv if parallel else SerialEnv
     return batched(num_envs, creator)
