@@ -7,8 +7,8 @@ Works on any run directory the Vlearn and SAC recipes wrote, finished or interru
 (``checkpoints/last.pt``; its config says which recipe and task). The policy acts as the
 run's own evaluations do: deterministically, Vlearn with the projected policy's mean. The
 video is the first episode again, rendered (the same seed, so the same episode: its return
-is printed beside the first episode's); GIF needs nothing more, MP4 needs
-``pip install imageio[ffmpeg]``. Rendering off-screen needs an OpenGL backend for MuJoCo
+is printed beside the first episode's); GIF needs nothing more, MP4 needs imageio's ffmpeg
+(``pip install -e ".[video]"``). Rendering off-screen needs an OpenGL backend for MuJoCo
 (``MUJOCO_GL=egl`` or ``osmesa``).
 """
 

@@ -131,13 +131,24 @@ def test_bad_requests_are_refused_with_what_to_do(tmp_path, trained_run):
         evaluate.main([str(tmp_path)])
 
 
-def test_mp4_without_ffmpeg_names_the_install(tmp_path):
-    try:
-        import imageio_ffmpeg  # noqa: F401
+def test_mp4_holds_every_frame_at_its_rate(tmp_path):
+    imageio = pytest.importorskip("imageio.v2")
+    pytest.importorskip("imageio_ffmpeg", reason="MP4 needs imageio's ffmpeg")
+    frames = torch.randint(0, 256, (12, 32, 48, 3), dtype=torch.uint8).numpy()
+    path = write_video(tmp_path / "policy.mp4", frames, fps=25)
+    with imageio.get_reader(path) as reader:
+        assert reader.count_frames() == 12
+        assert reader.get_meta_data()["fps"] == pytest.approx(25)
+        assert reader.get_data(0).shape == (32, 48, 3)
 
-        pytest.skip("imageio's ffmpeg is installed here: MP4 works")
-    except ImportError:
-        pass
+
+def test_mp4_without_ffmpeg_names_the_install(tmp_path, monkeypatch):
+    imageio = pytest.importorskip("imageio.v2")
+
+    def no_ffmpeg(*args, **kwargs):  # what imageio raises when its plugin is missing
+        raise ImportError("No module named 'imageio_ffmpeg'")
+
+    monkeypatch.setattr(imageio, "mimwrite", no_ffmpeg)
     frames = torch.zeros(3, 8, 8, 3, dtype=torch.uint8).numpy()
-    with pytest.raises(ValueError, match=r"imageio\[ffmpeg\]"):
+    with pytest.raises(ValueError, match=r"\.\[video\]"):
         write_video(tmp_path / "policy.mp4", frames, fps=25)

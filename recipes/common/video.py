@@ -24,8 +24,8 @@ def _check_suffix(path: Path) -> None:
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise ValueError(
             f"video path {str(path)!r}: expected a name ending in one of "
-            f"{list(VIDEO_SUFFIXES)} (GIF needs nothing more; MP4 needs "
-            "pip install imageio[ffmpeg])."
+            f"{list(VIDEO_SUFFIXES)} (GIF needs nothing more; MP4 needs imageio's "
+            "ffmpeg: pip install -e '.[video]')."
         )
 
 
@@ -105,6 +105,6 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     except (ImportError, ValueError, RuntimeError) as err:
         raise ValueError(
             f"could not write {str(path)!r}: MP4 needs imageio with ffmpeg (pip install "
-            f"imageio[ffmpeg]); or write a .gif. ({err})"
+            f"-e '.[video]', i.e. imageio[ffmpeg]); or write a .gif. ({err})"
         ) from err
     return path
