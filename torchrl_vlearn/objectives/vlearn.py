@@ -19,42 +19,26 @@ from torchrl.objectives.utils import (
 
 from torchrl_vlearn.objectives._checks import (
     _as_tuple,
+    _check_batch,
     _check_ensemble_reductions,
+    _check_estimators,
     _check_options,
+    _check_projection,
     _gaussian_of,
 )
+from torchrl_vlearn.objectives._diagnostics import DIAGNOSTICS, loss_diagnostics
 from torchrl_vlearn.objectives._targets import (
     _NEEDS_TARGET_VALUE,
-    _POLICY_GRADIENTS,
     _TARGETS,
     _reduce_ensemble,
-    clip_fraction,
-    effective_sample_size,
     importance_weights,
     off_policy_lambda_return,
     retrace_advantage,
 )
-from torchrl_vlearn.modules import gaussian_entropy, gaussian_kl, trust_region_distance
+from torchrl_vlearn.modules import gaussian_entropy
 from torchrl_vlearn.modules.ensemble import stacked_forward
 
 __all__ = ["VLearnLoss"]
-
-_DIAGNOSTICS = (
-    "importance_weight_mean",
-    "importance_weight_max",
-    "clip_fraction",
-    "ess",
-    "kl_projected_old",
-    "kl_current_projected",
-    "entropy",
-    "mean_bound_active",
-    "cov_bound_active",
-    "value_mean",
-    "value_spread",
-    "value_target_mean",
-    "advantage_mean",
-    "advantage_std",
-)
 
 
 class VLearnLoss(LossModule):
@@ -222,8 +206,18 @@ class VLearnLoss(LossModule):
 
     Raises:
         TypeError: if the actor is not a ProbabilisticActor over a supported Gaussian.
-        ValueError: for an unknown ``critic_loss``, ``loss_function`` or ``reduction``,
-            a non-positive ``ratio_clip``, or a projection of the wrong covariance type.
+        ValueError: for an unknown ``critic_loss``, ``loss_function``, ``reduction``,
+            ensemble reduction or ``policy_gradient``; a non-positive ``ratio_clip``; a
+            ``dual_clip`` below it; a :math:`\lambda` outside :math:`[0, 1]`;
+            ``critic_lambda`` with a ``critic_loss`` other than ``"wis"``;
+            ``ensemble_pessimism`` given without a ``"pessimistic"`` reduction or missing
+            with one; or a projection of the wrong covariance type. Each message names
+            the option and the fix. From :meth:`forward`: a batch that is not
+            ``[num_slices, time]`` where a :math:`\lambda` option needs slices, or has
+            non-finite rewards or log-probs.
+        KeyError: from :meth:`forward`, a batch missing an entry the loss reads (for
+            the behaviour log-prob the message names
+            ``ProbabilisticActor(..., return_log_prob=True)``).
 
     Examples:
         >>> import torch
@@ -361,44 +355,16 @@ class VLearnLoss(LossModule):
         _check_options(
             critic_loss, ratio_clip, loss_function, reduction, num_value_nets
         )
-        if projection is not None and (projection.cov_type == "full") != full:
-            raise ValueError(
-                f"The projection has cov_type={projection.cov_type!r} but the actor's "
-                f"{dist_class.__name__} has a {'full' if full else 'diagonal'} "
-                f"covariance; build it with cov_type={'full' if full else 'diag'!r}."
-            )
+        _check_projection(projection, dist_class, full)
         if advantage_ensemble_reduction is None:
             advantage_ensemble_reduction = ensemble_reduction
         _check_ensemble_reductions(
             ensemble_reduction, advantage_ensemble_reduction, ensemble_pessimism
         )
-        if policy_gradient not in _POLICY_GRADIENTS:
-            raise ValueError(
-                f"policy_gradient={policy_gradient!r}; choose one of "
-                f"{list(_POLICY_GRADIENTS)} (SPEC §4 uses 'ratio')."
-            )
-        if policy_gradient == "dual_clip" and not dual_clip >= ratio_clip:
-            raise ValueError(
-                f"dual_clip={dual_clip!r}: the negative-advantage truncation must be at "
-                f"least ratio_clip={ratio_clip!r} (equal gives the 'ratio' estimator)."
-            )
-        for name, lmbda in (
-            ("advantage_lambda", advantage_lambda),
-            ("critic_lambda", critic_lambda),
-        ):
-            if not 0.0 <= lmbda <= 1.0:
-                raise ValueError(
-                    f"{name}={lmbda!r}: lambda must be in [0, 1] (0 is the paper's "
-                    "one-step estimate)."
-                )
-        if critic_lambda > 0 and critic_loss != "wis":
-            # V-trace and the unweighted ablation have targets of their own; summing
-            # V-trace-weighted TD errors into them would be neither variant.
-            raise ValueError(
-                f"critic_lambda={critic_lambda!r} is Vlearn's weighted target "
-                f"(critic_loss='wis'); critic_loss={critic_loss!r} keeps its one-step "
-                "target. Use critic_loss='wis' or critic_lambda=0."
-            )
+        _check_estimators(
+            policy_gradient, dual_clip, ratio_clip, critic_loss,
+            advantage_lambda=advantage_lambda, critic_lambda=critic_lambda,
+        )  # fmt: skip
         super().__init__()
         self.convert_to_functional(
             actor_network, "actor_network", create_target_params=True
@@ -515,7 +481,7 @@ class VLearnLoss(LossModule):
                 and self.projection.entropy_bound() is not None
             )
             entropy_bound = ["entropy_bound_active"] if controls_entropy else []
-            self._out_keys = losses + list(_DIAGNOSTICS) + entropy_bound
+            self._out_keys = losses + list(DIAGNOSTICS) + entropy_bound
         return self._out_keys
 
     @out_keys.setter
@@ -850,96 +816,28 @@ class VLearnLoss(LossModule):
     def _diagnostics(
         self, tensordict, policy, values, critic_meta, actor_meta
     ) -> dict[str, Tensor]:
-        keys, cov_type = self.tensor_keys, self._cov_type
-        loc, scale = policy.get(keys.loc), policy.get(keys.scale)
-        proj_loc, proj_scale = policy.get(keys.proj_loc), policy.get(keys.proj_scale)
-        old = policy.get(keys.old_loc), policy.get(keys.old_scale)
-        log_prob = policy.get(keys.proj_log_prob)
-        weight, advantage = critic_meta["importance_weight"], actor_meta["advantage"]
-        behaviour = tensordict.get(keys.behaviour_log_prob)
-        entropy = gaussian_entropy(proj_scale, cov_type)
-        out = {
-            "importance_weight_mean": weight.mean(),
-            "importance_weight_max": weight.max(),
-            "clip_fraction": clip_fraction(log_prob, behaviour, self.ratio_clip),
-            "ess": effective_sample_size(weight),
-            "kl_projected_old": sum(
-                gaussian_kl(proj_loc, proj_scale, *old, cov_type)
-            ).mean(),
-            "kl_current_projected": sum(
-                gaussian_kl(loc, scale, proj_loc, proj_scale, cov_type)
-            ).mean(),
-            "entropy": entropy.mean(),
-        }
-        # How often each bound binds: the share of states the projection moved.
-        projection = self.projection
-        if projection is None:
-            out["mean_bound_active"] = out["cov_bound_active"] = torch.zeros_like(
-                weight[0]
-            )
-        else:
-            mean_d, cov_d = trust_region_distance(
-                projection.kind, loc, scale, *old, cov_type
-            )
-            out["mean_bound_active"] = (mean_d > projection.mean_bound).float().mean()
-            out["cov_bound_active"] = (cov_d > projection.cov_bound).float().mean()
-            beta = projection.entropy_bound()
-            if beta is not None:
-                # Where the control binds it leaves H(π̃) at β_t (up to rounding), above
-                # it elsewhere; with equality=True every state is at it.
-                beta = beta.to(entropy)
-                at_bound = entropy <= beta + 1e-4 * beta.abs().clamp_min(1.0)
-                out["entropy_bound_active"] = at_bound.float().mean()
-        return out | {
-            "value_mean": values["value"].mean(),
-            # ensemble disagreement: what a min over the ensemble subtracts, per step
-            "value_spread": (
-                values["value"].max(0).values - values["value"].min(0).values
-            )
-            .detach()
-            .mean(),
-            "value_target_mean": critic_meta["value_target"].mean(),
-            "advantage_mean": advantage.mean(),
-            "advantage_std": advantage.std(),
-        }
+        return loss_diagnostics(
+            policy,
+            values,
+            critic_meta,
+            actor_meta,
+            tensordict.get(self.tensor_keys.behaviour_log_prob),
+            keys=self.tensor_keys,
+            cov_type=self._cov_type,
+            ratio_clip=self.ratio_clip,
+            projection=self.projection,
+        )
 
     def _check_batch(self, tensordict: TensorDictBase) -> None:
         """Structural checks (always; they compile), value checks (eager, opt-out)."""
-        keys = self.tensor_keys
-        behaviour = tensordict.get(keys.behaviour_log_prob, None)
-        if behaviour is None:
-            raise KeyError(
-                f"VLearnLoss needs the behaviour log-prob at "
-                f"{keys.behaviour_log_prob!r}; the batch has none. Collect with "
-                "ProbabilisticActor(..., return_log_prob=True), and give random "
-                "warm-up actions their real density (uniform: -sum(log(high - low)))."
-            )
-        if behaviour.requires_grad:
-            raise ValueError(
-                f"The behaviour log-prob at {keys.behaviour_log_prob!r} requires grad: "
-                "it must be a constant stored at collection time. Collect under "
-                "torch.no_grad() or store it with .detach()."
-            )
-        for key in (keys.action, *self.value_network.in_keys):
-            if tensordict.get(key, None) is None:
-                raise KeyError(f"VLearnLoss needs {key!r} in the batch; it is missing.")
-        needed = (keys.reward, keys.done, keys.terminated, *self.value_network.in_keys)
-        for key in needed:
-            if tensordict.get(("next", *_as_tuple(key)), None) is None:
-                raise KeyError(
-                    f"VLearnLoss needs ('next', {key!r}) in the batch; it is missing. "
-                    "Store whole transitions (the collector's output, with its 'next' "
-                    "entries)."
-                )
-        if self._slice_option is not None:
-            self._check_slices(tensordict)
-        if self.check_inputs and not torch.compiler.is_compiling():
-            for key in (keys.behaviour_log_prob, ("next", keys.reward)):
-                if not bool(torch.isfinite(tensordict.get(key)).all()):
-                    raise ValueError(
-                        f"The batch has non-finite values at {key!r}. Check the "
-                        "collector (a zero-density behaviour action gives -inf)."
-                    )
+        name = self._slice_option
+        _check_batch(
+            tensordict,
+            self.tensor_keys,
+            self.value_network.in_keys,
+            slice_option=None if name is None else (name, getattr(self, name)),
+            check_values=self.check_inputs and not torch.compiler.is_compiling(),
+        )
 
     @property
     def _slice_option(self) -> str | None:
@@ -948,34 +846,3 @@ class VLearnLoss(LossModule):
             if getattr(self, name) > 0:
                 return name
         return None
-
-    def _check_slices(self, tensordict: TensorDictBase) -> None:
-        """A λ estimate: the batch's last dimension must be time."""
-        name = self._slice_option
-        option = f"{name}={getattr(self, name)}"
-        if tensordict.batch_dims < 2:
-            raise ValueError(
-                f"{option} sums TD errors along replayed trajectory slices, so the "
-                "batch must be [num_slices, time]; it has "
-                f"batch_size={list(tensordict.batch_size)}. Sample with "
-                "SliceSampler(slice_len=..., output_layout='batch_time') (the recipes: "
-                f"replay_buffer.slice_len), or set {name}=0."
-            )
-        if not self.check_inputs or torch.compiler.is_compiling():
-            return
-        # Within a trajectory, step t's next state is step t+1's state: a flat batch
-        # reshaped to [slices, time], or slices across episode ends, would break this.
-        earlier, later = tensordict[..., :-1], tensordict[..., 1:]
-        done = earlier.get(("next", self.tensor_keys.done)).reshape(earlier.shape)
-        for key in self.value_network.in_keys:
-            nxt, now = earlier.get(("next", *_as_tuple(key))), later.get(key)
-            same = torch.isclose(nxt, now).flatten(earlier.batch_dims).all(-1)
-            if not bool((same | done).all()):
-                raise ValueError(
-                    f"{option}: the batch is not "
-                    f"trajectory slices along its last dimension: ('next', {key!r}) at "
-                    f"step t differs from {key!r} at step t+1 where the episode goes "
-                    "on. Sample with SliceSampler(slice_len=..., "
-                    "output_layout='batch_time', traj_key=('collector', 'traj_ids')), "
-                    "which keeps each slice inside one trajectory."
-                )
