@@ -305,3 +305,22 @@ class TestVLearnOptimizationStepper:
             norm = torch.linalg.vector_norm(torch.cat([d.flatten() for d in deltas]))
             assert math.isclose(float(norm), 1e-3, rel_tol=1e-4), group
         assert "td_error" in batch.keys()
+
+
+def test_config_builds_the_old_policys_own_rate(tmp_path):
+    """``trainer.target_net_updater`` as a VLearnTargetUpdate partial (preset=fast's rate)."""
+    from torchrl_vlearn.objectives import VLearnTargetUpdate
+
+    cfg = _compose(
+        tmp_path,
+        "trainer.target_net_updater={_target_:torchrl_vlearn.objectives."
+        "VLearnTargetUpdate,_partial_:true,tau_pi:0.05}",
+    )
+    trainer = hydra.utils.instantiate(cfg.trainer)
+    try:
+        updater = trainer.target_net_updater
+        assert isinstance(updater, VLearnTargetUpdate)
+        assert (updater.tau, updater.tau_pi) == (5e-3, 0.05)
+        assert updater.loss is trainer.loss_module
+    finally:
+        trainer.collector.shutdown()

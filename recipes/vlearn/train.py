@@ -18,11 +18,18 @@ import hydra
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torch import optim
-from torchrl.objectives import SoftUpdate
-from torchrl_vlearn.modules import EntropyControl, gaussian_entropy, TRPLProjection
-from torchrl_vlearn.objectives import AdaptivePessimism, VLearnLoss
+from torchrl_vlearn.modules import (
+    EntropyControl,
+    gaussian_entropy,
+    ProjectedMeanPolicy,
+    TRPLProjection,
+)
+from torchrl_vlearn.objectives import (
+    AdaptivePessimism,
+    VLearnLoss,
+    VLearnTargetUpdate,
+)
 
 from recipes.common import (
     Agent,
@@ -37,81 +44,15 @@ from recipes.common import (
 )
 
 
-class TargetUpdater(SoftUpdate):
-    """Polyak targets: critics at ``tau``, the old policy at ``tau_pi`` (SPEC §2).
+class TargetUpdater(VLearnTargetUpdate):
+    """The loss's targets (critics at ``tau``, the old policy at ``tau_pi`` or copied every
+    ``hard_copy_every`` updates), then one step of the projection's entropy schedule,
+    which counts updates."""
 
-    With ``hard_copy_every > 0`` the old policy is instead copied from the actor every
-    that many updates. A ``SoftUpdate`` (which moves every target at one rate) with its
-    own ``step``, so TorchRL knows the targets have an updater.
-    """
-
-    def __init__(
-        self, loss: VLearnLoss, *, tau: float, tau_pi: float, hard_copy_every: int
-    ):
-        super().__init__(loss, tau=tau)
-        self.loss, self.tau, self.tau_pi = loss, tau, tau_pi
-        self.hard_copy_every, self.updates = hard_copy_every, 0
-
-    @torch.no_grad()
-    def step_critic(self) -> None:
-        """The critics' targets alone, after a critic-only step (optim.critic_updates)."""
-        loss = self.loss
-        loss.target_value_network_params.data.lerp_(
-            loss.value_network_params.data, self.tau
-        )
-
-    @torch.no_grad()
     def step(self) -> None:
-        loss = self.loss
-        self.step_critic()
-        self.updates += 1
-        old, current = (
-            loss.target_actor_network_params.data,
-            loss.actor_network_params.data,
-        )
-        if self.hard_copy_every <= 0:
-            old.lerp_(current, self.tau_pi)
-        elif self.updates % self.hard_copy_every == 0:
-            old.copy_(current)
-        if loss.projection is not None:  # the entropy schedule counts updates
-            loss.projection.step()
-
-    def state_dict(self) -> dict:
-        # the hard-copy phase survives a resume: copies keep their every-K rhythm
-        return {**super().state_dict(), "updates": self.updates}
-
-    def load_state_dict(self, state_dict) -> None:
-        super().load_state_dict(state_dict)
-        self.updates = state_dict.get("updates", self.updates)
-
-
-class ProjectedMeanPolicy(TensorDictModuleBase):
-    """Deterministic evaluation policy: the mode of the projected policy (SPEC §4).
-
-    Writes ``action`` from ``observation`` through the loss's own projection of the
-    current policy onto the trust region around the old one.
-    """
-
-    def __init__(self, loss: VLearnLoss, actor) -> None:
-        super().__init__()
-        self.loss = loss
-        self.dist_module = actor.module[-1]  # ProbabilisticTensorDictModule
-        self.action_dim = actor.spec["action"].shape[-1]
-        self.in_keys, self.out_keys = ["observation"], ["action"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs = tensordict.get("observation")
-        # policy_params scores a stored action too; a placeholder serves here.
-        query = tensordict.select("observation").copy()
-        query.set("action", obs.new_zeros(*obs.shape[:-1], self.action_dim))
-        params = self.loss.policy_params(query)
-        dist = self.dist_module.distribution_class(
-            loc=params.get("proj_loc"),
-            scale=params.get("proj_scale"),
-            **self.dist_module.distribution_kwargs,
-        )
-        tensordict.set("action", dist.deterministic_sample)
-        return tensordict
+        super().step()
+        if self.loss.projection is not None:
+            self.loss.projection.step()
 
 
 def make_entropy_control(cfg: DictConfig, action_dim: int) -> EntropyControl | None:
@@ -310,7 +251,7 @@ def make_agent(cfg: DictConfig, obs_dim: int, action_spec) -> Agent:
     actor = make_actor(cfg.network, obs_dim, action_spec)
     value = make_critic(cfg.network, obs_dim)
     loss, updater = make_loss_module(cfg, actor, value, action_spec.shape[-1])
-    eval_policy = ProjectedMeanPolicy(loss, actor) if cfg.eval.projected_mean else None
+    eval_policy = ProjectedMeanPolicy(loss) if cfg.eval.projected_mean else None
 
     def critic_loss_fn(batch: TensorDictBase) -> torch.Tensor:
         # the importance weights need the projected policy, but no actor gradient

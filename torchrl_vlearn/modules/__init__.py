@@ -1,6 +1,6 @@
 """TensorDict modules of torchrl_vlearn: the TRPL trust-region projections (SPEC §5),
-running observation normalisation, and stacked-parameter ensembles (SimBa's residual
-block included)."""
+Vlearn's evaluation policy (the projected policy's mode), running observation
+normalisation, and stacked-parameter ensembles (SimBa's residual block included)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from torchrl_vlearn.modules.observation_norm import (
     NormalizedObservation,
     RunningObservationNorm,
 )
+from torchrl_vlearn.modules.projected_mean import ProjectedMeanPolicy
 from torchrl_vlearn.modules.trpl import (
     EntropyControl,
     GaussianProjection,
@@ -25,6 +26,7 @@ __all__ = [
     "EntropyControl",
     "GaussianProjection",
     "NormalizedObservation",
+    "ProjectedMeanPolicy",
     "ResidualBlock",
     "RunningObservationNorm",
     "TRPLProjection",

@@ -9,6 +9,7 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor
+from torch.distributions import Distribution
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import (
     _vmap_func,
@@ -68,10 +69,8 @@ class VLearnLoss(LossModule):
     actor see the same minibatch. The old policy is the target copy of the actor's
     parameters (``target_actor_network_params``) and the target critics are
     ``target_value_network_params``: ``SoftUpdate(loss, tau=5e-3)`` moves both at one
-    rate (SPEC §2). For another rate for the old policy, or a hard copy every K updates,
-    skip the updater and move each by hand:
-    ``loss.target_value_network_params.data.lerp_(loss.value_network_params.data, tau)``
-    and the same for ``target_actor_network_params`` with ``tau_pi`` (or ``.copy_``).
+    rate (SPEC §2); :class:`~torchrl_vlearn.objectives.VLearnTargetUpdate` gives the old
+    policy a rate of its own (``tau_pi``) or a hard copy every K updates.
 
     .. note::
         ``loss_actor`` is :math:`\mathcal{L}_\pi` only; the SPEC's actor objective is
@@ -523,6 +522,21 @@ class VLearnLoss(LossModule):
             carry gradient.
         """
         keys = self.tensor_keys
+        gaussians = self._policy_gaussians(tensordict)
+        dist = self._projected(gaussians)
+        gaussians[keys.proj_log_prob] = dist.log_prob(tensordict.get(keys.action))
+        return TensorDict(gaussians, batch_size=tensordict.batch_size)
+
+    @torch.no_grad()
+    def projected_dist(self, tensordict: TensorDictBase) -> Distribution:
+        r"""The projected policy :math:`\tilde\pi(\cdot|s)` at the batch's states,
+        without gradient: the policy every ratio scores (SPEC §2), whose mode is the
+        evaluation action (SPEC §4;
+        :class:`~torchrl_vlearn.modules.ProjectedMeanPolicy` acts with it)."""
+        return self._projected(self._policy_gaussians(tensordict))
+
+    def _policy_gaussians(self, tensordict: TensorDictBase) -> dict[str, Tensor]:
+        keys = self.tensor_keys
         obs = tensordict.select(*self.actor_network.in_keys, strict=False)
         with self.actor_network_params.to_module(self.actor_network):
             current = self.actor_network.get_dist_params(obs.copy())
@@ -539,16 +553,19 @@ class VLearnLoss(LossModule):
             proj_loc, proj_scale = self.projection.project(
                 loc, scale, old_loc, old_scale
             )
-        dist = self._dist_class(
-            loc=proj_loc, **{self._scale_kwarg: proj_scale}, **self._dist_kwargs
-        )
-        proj_log_prob = dist.log_prob(tensordict.get(keys.action))
-        params = {
+        return {
             keys.loc: loc, keys.scale: scale, keys.old_loc: old_loc,
             keys.old_scale: old_scale, keys.proj_loc: proj_loc,
-            keys.proj_scale: proj_scale, keys.proj_log_prob: proj_log_prob,
+            keys.proj_scale: proj_scale,
         }  # fmt: skip
-        return TensorDict(params, batch_size=tensordict.batch_size)
+
+    def _projected(self, gaussians: dict[str, Tensor]) -> Distribution:
+        keys = self.tensor_keys
+        return self._dist_class(
+            loc=gaussians[keys.proj_loc],
+            **{self._scale_kwarg: gaussians[keys.proj_scale]},
+            **self._dist_kwargs,
+        )
 
     def value_predictions(
         self, tensordict: TensorDictBase, *, online_next: bool = True

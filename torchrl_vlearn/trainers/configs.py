@@ -136,8 +136,11 @@ class VLearnTrainerConfig(TrainerConfig):
     Every keyword of ``VLearnTrainer.__init__`` is a field, plus ``hooks`` (extra
     :class:`~torchrl.trainers.TrainerHookBase` instances to register). ``collector`` and
     ``optimizer`` may be partials (the optimizer receives ``loss_module.parameters()``),
-    ``target_net_updater`` a partial taking the loss; ``None`` uses
-    ``SoftUpdate(loss, tau=5e-3)`` (SPEC §2). ``total_frames=None`` takes the collector's.
+    ``target_net_updater`` a partial taking the loss (``loss_module``); ``None`` uses
+    ``SoftUpdate(loss, tau=5e-3)`` (SPEC §2), and
+    ``{_target_: torchrl_vlearn.objectives.VLearnTargetUpdate, _partial_: true,
+    tau_pi: 0.05}`` moves the old policy at a rate of its own (as the recipes'
+    ``preset=fast``). ``total_frames=None`` takes the collector's.
     """
 
     collector: Any = MISSING
