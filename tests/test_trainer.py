@@ -323,4 +323,4 @@ def test_config_builds_the_old_policys_own_rate(tmp_path):
         assert (updater.tau, updater.tau_pi) == (5e-3, 0.05)
         assert updater.loss is trainer.loss_module
     finally:
-        trainer.collector.shutdown()
+        trainer.shutdown()
