@@ -24,8 +24,8 @@ import torch
 from recipes.common import evaluate, make_environment
 from recipes.common.trained import load_trained_run
 from recipes.common.video import (
-    VIDEO_SUFFIXES,
     RenderError,
+    check_video_path,
     record_episode,
     write_video,
 )
@@ -67,10 +67,8 @@ def evaluate_run(
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: expected at least 1.")
-    if video is not None and Path(video).suffix.lower() not in VIDEO_SUFFIXES:
-        raise ValueError(
-            f"video={str(video)!r}: expected a name ending in one of {list(VIDEO_SUFFIXES)}."
-        )
+    if video is not None:
+        video = check_video_path(video)  # before the checkpoint is loaded
     run = load_trained_run(run_dir)
     cfg = run.cfg
     seed = cfg.seed + 10_000 if seed is None else seed

@@ -10,7 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torchrl_vlearn.modules import NormalizedObservation, RunningObservationNorm
 
-from recipes.common.checkpoints import load_module_state, load_run_checkpoint
+from recipes.common.checkpoints import load_run_checkpoint
 from recipes.common.data import make_replay_buffer
 from recipes.common.envs import make_environment
 from recipes.common.loop import Agent, restore_checkpoint
@@ -78,10 +78,8 @@ def load_trained_run(run_dir: str | Path, *, replay_buffer: bool = False) -> Tra
     buffer = make_replay_buffer(
         cfg.replay_buffer, batch_size=cfg.optim.batch_size, device="cpu"
     )
+    # the loss holds the actor's parameters, which the acting module shares (tested)
     counters = restore_checkpoint(agent, buffer, state, path, obs_norm)
-    # The loss holds the actor's parameters and the acting module shares them; loading the
-    # module's own copy as well keeps that true for any recipe that does not share them.
-    load_module_state("actor", agent.actor, state["actor"], path)
     return TrainedRun(
         cfg, agent, obs_norm, buffer if replay_buffer else None, counters.frames, path
     )

@@ -20,13 +20,16 @@ class RenderError(RuntimeError):
     """MuJoCo has no OpenGL backend to render with on this machine."""
 
 
-def _check_suffix(path: Path) -> None:
+def check_video_path(path: str | Path) -> Path:
+    """``path`` as a ``Path``, if it names a video format this module writes."""
+    path = Path(path)
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise ValueError(
             f"video path {str(path)!r}: expected a name ending in one of "
             f"{list(VIDEO_SUFFIXES)} (GIF needs nothing more; MP4 needs imageio's "
             "ffmpeg: pip install -e '.[video]')."
         )
+    return path
 
 
 def _pixel_env(env_cfg: DictConfig):
@@ -83,8 +86,7 @@ def record_episode(
 
 def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     """Write ``frames`` (``uint8``, ``[T, H, W, 3]``) to ``path``, a ``.gif`` or ``.mp4``."""
-    path = Path(path)
-    _check_suffix(path)
+    path = check_video_path(path)
     if not fps > 0:
         raise ValueError(f"fps={fps}: expected a positive frame rate.")
     path.parent.mkdir(parents=True, exist_ok=True)
